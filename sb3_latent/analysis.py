@@ -398,6 +398,30 @@ def q_error_markdown(results: Sequence[QErrorResult]) -> str:
     return "\n".join(lines)
 
 
+def q_error_rows(results: Sequence[QErrorResult]) -> list[dict[str, Any]]:
+    """One flat row per run (the CSV form of :func:`q_error_markdown`)."""
+    rows = []
+    for r in results:
+        row: dict[str, Any] = {
+            "run_dir": r.run_dir, "algo": r.algo, "dataset": r.dataset, "critic": r.critic,
+            "gamma": r.gamma, "n_episodes": r.n_episodes, "n_steps": r.n_steps, "n_steps_used": r.n_steps_used,
+            "normalized_score": r.normalized_score,
+        }  # fmt: skip
+        for which in ("min", "q1"):
+            row.update({f"{which}_{k}": v for k, v in r.stats[which].items()})
+        rows.append(row)
+    return rows
+
+
+def write_q_error_report(results: Sequence[QErrorResult], out_dir: str | Path) -> dict[str, Path]:
+    """Write the runs' Q-error table as ``out_dir/q_error.md`` and ``out_dir/q_error.csv``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    md = out / "q_error.md"
+    md.write_text(q_error_markdown(results) + "\n")
+    return {"q_error_md": md, "q_error_csv": _write_csv(q_error_rows(results), out / "q_error.csv")}
+
+
 # ----------------------------------------------------------------------------------------------
 # Sweeps on the benchmark grid
 # ----------------------------------------------------------------------------------------------
@@ -816,6 +840,7 @@ def _analyze_parser(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--tail-weight", type=float, default=0.01, help="largest gamma^(T-t) kept with --truncation drop")
     q.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     q.add_argument("--no-plot", action="store_true", help="no scatter PNG")
+    q.add_argument("--out", default=None, metavar="DIR", help="also write the runs' table as DIR/q_error.md and .csv")
     q.set_defaults(func=_run_q_error)
 
     phi = analyses.add_parser(
@@ -878,6 +903,9 @@ def _run_q_error(args: argparse.Namespace) -> int:
             failed += 1
     if results:
         print(q_error_markdown(results))
+        if args.out:
+            for path in write_q_error_report(results, args.out).values():
+                print(f"wrote {path}")
         for r in results:
             print(
                 f"{r.run_dir}: reward scale {r.reward_scale:.4g}, shift {r.reward_shift:g}, gamma {r.gamma:g}; wrote {', '.join(r.files.values())}"

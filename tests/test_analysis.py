@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -166,6 +167,22 @@ def test_q_error_needs_a_critic(runs, capsys):
         q_error(runs["diffusion_bc"], n_episodes=1, device="cpu")
     assert main(["analyze", "q-error", runs["bc"], "--n-episodes", "1", "--device", "cpu"]) == 2
     assert "has no critic" in capsys.readouterr().err
+
+
+def test_q_error_command_writes_one_table_of_all_runs(runs, tmp_path, capsys):
+    from sb3_latent.cli import main
+
+    out = tmp_path / "q_error"
+    argv = ["analyze", "q-error", runs["td3"], runs["dqs"], "--n-episodes", "1", "--truncation", "ignore"]
+    assert main([*argv, "--device", "cpu", "--no-plot", "--out", str(out)]) == 0
+    md = (out / "q_error.md").read_text()
+    lines = md.strip().splitlines()
+    assert len(lines) == 4 and "| td3 |" in lines[2] and "| dqs |" in lines[3]  # header, rule, one line per run
+    rows = (out / "q_error.csv").read_text().splitlines()
+    assert len(rows) == 3 and "min_mse" in rows[0] and "q1_overestimated_fraction" in rows[0]
+    stored = json.loads((Path(runs["td3"]) / "q_error.json").read_text())
+    assert f"{stored['stats']['min']['mse']:.4g}" in md  # the table holds what each run folder holds
+    assert "wrote" in capsys.readouterr().out
 
 
 # ----------------------------------------------------------------------------------------------
