@@ -385,13 +385,17 @@ def plot_q_error(result: QErrorResult, path: str | Path) -> Path:
 
 
 def q_error_markdown(results: Sequence[QErrorResult]) -> str:
-    head = "| run | algo | episodes | steps used | score | min Q: MSE | bias | overestimated | Q1: MSE | bias | overestimated |"
-    lines = [head, "|---|---|---|---|---|---|---|---|---|---|---|"]
+    """One row per run; Q, G, MSE and bias are in the units the critic learned: rewards x ``reward scale``."""
+    head = (
+        "| run | algo | episodes | steps used | score | reward scale "
+        "| min Q: MSE | bias | overestimated | Q1: MSE | bias | overestimated |"
+    )
+    lines = [head, "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         m, q1 = r.stats["min"], r.stats["q1"]
         score = "-" if r.normalized_score is None else f"{r.normalized_score:.1f}"
         lines.append(
-            f"| {r.run_dir} | {r.algo} | {r.n_episodes} | {r.n_steps_used}/{r.n_steps} | {score} "
+            f"| {r.run_dir} | {r.algo} | {r.n_episodes} | {r.n_steps_used}/{r.n_steps} | {score} | {r.reward_scale:.4g} "
             f"| {m['mse']:.4g} | {m['bias']:+.4g} | {100 * m['overestimated_fraction']:.0f}% "
             f"| {q1['mse']:.4g} | {q1['bias']:+.4g} | {100 * q1['overestimated_fraction']:.0f}% |"
         )
@@ -404,7 +408,7 @@ def q_error_rows(results: Sequence[QErrorResult]) -> list[dict[str, Any]]:
     for r in results:
         row: dict[str, Any] = {
             "run_dir": r.run_dir, "algo": r.algo, "dataset": r.dataset, "critic": r.critic,
-            "gamma": r.gamma, "n_episodes": r.n_episodes, "n_steps": r.n_steps, "n_steps_used": r.n_steps_used,
+            "gamma": r.gamma, "reward_scale": r.reward_scale, "reward_shift": r.reward_shift, "n_episodes": r.n_episodes, "n_steps": r.n_steps, "n_steps_used": r.n_steps_used,
             "normalized_score": r.normalized_score,
         }  # fmt: skip
         for which in ("min", "q1"):
