@@ -417,13 +417,68 @@ def q_error_rows(results: Sequence[QErrorResult]) -> list[dict[str, Any]]:
     return rows
 
 
+def q_error_summary(results: Sequence[QErrorResult]) -> list[dict[str, Any]]:
+    """The runs grouped by experiment folder (the seeds of one config), min-Q statistics in env reward units.
+
+    Bias and RMSE are divided by the critic's reward scale, so algorithms that rescale rewards
+    (DQS) compare with the rest; mean Q and mean G are converted only when there is no reward
+    shift (with one they carry a shift / (1 - gamma)-like offset and are left NaN).
+    """
+    groups: dict[tuple[str, str], list[QErrorResult]] = {}
+    for r in results:
+        groups.setdefault((str(Path(r.run_dir).parent), r.dataset), []).append(r)
+    rows = []
+    for (group, dataset), rs in groups.items():
+        per_run = [(r.stats["min"], r.reward_scale, r.reward_shift == 0) for r in rs]
+        bias = [m["bias"] / k for m, k, _ in per_run]
+        over = [100 * m["overestimated_fraction"] for m, _, _ in per_run]
+        no_shift = all(ok for *_, ok in per_run)
+        scores = [r.normalized_score for r in rs if r.normalized_score is not None]
+        rows.append({
+            "group": group, "algo": rs[0].algo, "dataset": dataset, "runs": len(rs),
+            "normalized_score": float(np.mean(scores)) if scores else float("nan"),
+            "mean_q": float(np.mean([m["mean_q"] / k for m, k, _ in per_run])) if no_shift else float("nan"),
+            "mean_return": float(np.mean([m["mean_return"] / k for m, k, _ in per_run])) if no_shift else float("nan"),
+            "bias": float(np.mean(bias)), "bias_std": float(np.std(bias, ddof=1)) if len(rs) > 1 else 0.0,
+            "rmse": float(np.mean([m["rmse"] / k for m, k, _ in per_run])),
+            "overestimated_pct": float(np.mean(over)), "overestimated_pct_min": min(over), "overestimated_pct_max": max(over),
+        })  # fmt: skip
+    return rows
+
+
+def q_error_summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """Mean over each group's runs, env reward units; ± is the std over the runs (seeds)."""
+    lines = [
+        "| runs in | algo | runs | score | mean Q | mean G | bias Q - G | RMSE | steps overestimated (range) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    f = lambda x, fmt="{:.0f}": "-" if not np.isfinite(x) else fmt.format(x + 0.0)  # noqa: E731
+    for r in rows:
+        lines.append(
+            f"| {r['group']} | {r['algo']} | {r['runs']} | {f(r['normalized_score'], '{:.1f}')} | {f(r['mean_q'])} "
+            f"| {f(r['mean_return'])} | {r['bias']:+.0f} ± {r['bias_std']:.0f} | {f(r['rmse'])} "
+            f"| {r['overestimated_pct']:.0f}% ({r['overestimated_pct_min']:.0f}-{r['overestimated_pct_max']:.0f}) |"
+        )
+    return "\n".join(lines)
+
+
 def write_q_error_report(results: Sequence[QErrorResult], out_dir: str | Path) -> dict[str, Path]:
-    """Write the runs' Q-error table as ``out_dir/q_error.md`` and ``out_dir/q_error.csv``."""
+    """Write ``out_dir/q_error.md`` (per-run table, then the per-group summary) and the two CSVs."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    summary = q_error_summary(results)
     md = out / "q_error.md"
-    md.write_text(q_error_markdown(results) + "\n")
-    return {"q_error_md": md, "q_error_csv": _write_csv(q_error_rows(results), out / "q_error.csv")}
+    md.write_text(
+        q_error_markdown(results)
+        + "\n\nMean over the runs of each folder (min over the critics, env reward units; ± std over runs):\n\n"
+        + q_error_summary_markdown(summary)
+        + "\n"
+    )
+    return {
+        "q_error_md": md,
+        "q_error_csv": _write_csv(q_error_rows(results), out / "q_error.csv"),
+        "q_error_summary_csv": _write_csv(summary, out / "q_error_summary.csv"),
+    }
 
 
 # ----------------------------------------------------------------------------------------------
@@ -907,6 +962,8 @@ def _run_q_error(args: argparse.Namespace) -> int:
             failed += 1
     if results:
         print(q_error_markdown(results))
+        print()
+        print(q_error_summary_markdown(q_error_summary(results)))
         if args.out:
             for path in write_q_error_report(results, args.out).values():
                 print(f"wrote {path}")

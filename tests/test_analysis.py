@@ -169,6 +169,31 @@ def test_q_error_needs_a_critic(runs, capsys):
     assert "has no critic" in capsys.readouterr().err
 
 
+def _q_result(run_dir, bias, over, scale=1.0, shift=0.0, score=1.0):
+    stats = {"n": 10, "mse": bias**2, "rmse": abs(bias), "bias": bias, "overestimated_fraction": over,
+             "mean_q": 10.0 + bias, "mean_return": 10.0}  # fmt: skip
+    return analysis.QErrorResult(
+        run_dir, "td3", "ds/a-v0", 0.99, scale, shift, "online", "drop", 0.01, 1, 10, 10, [0.0], score,
+        {"min": stats, "q1": stats}, np.zeros((2, 0)), np.zeros(0),
+    )  # fmt: skip
+
+
+def test_q_error_summary_groups_the_seeds_of_a_folder_in_env_reward_units():
+    results = [
+        _q_result("logs/dqs/ds-a-v0_1", bias=2.0, over=1.0, scale=0.5, score=4.0),
+        _q_result("logs/dqs/ds-a-v0_2", bias=-1.0, over=0.0, scale=0.5, score=2.0),
+        _q_result("logs/td3/ds-a-v0_1", bias=3.0, over=0.5, shift=1.0),
+    ]
+    dqs, td3 = analysis.q_error_summary(results)
+    assert (dqs["group"], dqs["runs"], td3["runs"]) == ("logs/dqs", 2, 1)
+    assert dqs["bias"] == pytest.approx(1.0) and dqs["bias_std"] == pytest.approx(np.std([4.0, -2.0], ddof=1))
+    assert dqs["mean_return"] == pytest.approx(20.0) and dqs["mean_q"] == pytest.approx(21.0)  # / scale 0.5
+    assert dqs["normalized_score"] == 3.0 and (dqs["overestimated_pct_min"], dqs["overestimated_pct_max"]) == (0, 100)
+    assert np.isnan(td3["mean_q"]) and td3["bias"] == 3.0  # a reward shift: no env-unit Q or G
+    md = analysis.q_error_summary_markdown([dqs, td3])
+    assert "| logs/dqs | td3 | 2 | 3.0 | 21 | 20 | +1 ± 4 | 3 | 50% (0-100) |" in md and "| - | - |" in md
+
+
 def test_q_error_command_writes_one_table_of_all_runs(runs, tmp_path, capsys):
     from sb3_latent.cli import main
 
@@ -177,7 +202,9 @@ def test_q_error_command_writes_one_table_of_all_runs(runs, tmp_path, capsys):
     assert main([*argv, "--device", "cpu", "--no-plot", "--out", str(out)]) == 0
     md = (out / "q_error.md").read_text()
     lines = md.strip().splitlines()
-    assert len(lines) == 4 and "| td3 |" in lines[2] and "| dqs |" in lines[3]  # header, rule, one line per run
+    assert len(lines) == 11 and "| td3 |" in lines[2] and "| dqs |" in lines[3]  # header, rule, one line per run
+    assert lines[7].startswith("| runs in |") and len(lines[9:]) == 2  # then one summary line per folder
+    assert (out / "q_error_summary.csv").read_text().count("\n") == 3
     rows = (out / "q_error.csv").read_text().splitlines()
     assert len(rows) == 3 and "min_mse" in rows[0] and "q1_overestimated_fraction" in rows[0]
     stored = json.loads((Path(runs["td3"]) / "q_error.json").read_text())
