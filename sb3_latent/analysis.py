@@ -439,7 +439,7 @@ def q_error_summary(results: Sequence[QErrorResult]) -> list[dict[str, Any]]:
             "normalized_score": float(np.mean(scores)) if scores else float("nan"),
             "mean_q": float(np.mean([m["mean_q"] / k for m, k, _ in per_run])) if no_shift else float("nan"),
             "mean_return": float(np.mean([m["mean_return"] / k for m, k, _ in per_run])) if no_shift else float("nan"),
-            "bias": float(np.mean(bias)), "bias_std": float(np.std(bias, ddof=1)) if len(rs) > 1 else 0.0,
+            "bias": float(np.mean(bias)), "bias_std": float(np.std(bias)),
             "rmse": float(np.mean([m["rmse"] / k for m, k, _ in per_run])),
             "overestimated_pct": float(np.mean(over)), "overestimated_pct_min": min(over), "overestimated_pct_max": max(over),
         })  # fmt: skip
@@ -447,7 +447,7 @@ def q_error_summary(results: Sequence[QErrorResult]) -> list[dict[str, Any]]:
 
 
 def q_error_summary_markdown(rows: Sequence[dict[str, Any]]) -> str:
-    """Mean over each group's runs, env reward units; ± is the std over the runs (seeds)."""
+    """Mean over each group's runs, env reward units; ± is the std over the runs (seeds), as in the grid's tables."""
     lines = [
         "| runs in | algo | runs | score | mean Q | mean G | bias Q - G | RMSE | steps overestimated (range) |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -651,8 +651,11 @@ def evaluate_candidates(
     device: str = "auto",
     seed: int | None = None,
     cache: bool = True,
+    candidate_selection: str | None = None,
 ) -> list[dict[str, Any]]:
     """Evaluate a trained DQS run with each number of action candidates N (set on the loaded policy).
+
+    ``candidate_selection`` (``"softmax"`` / ``"argmax"``) overrides the run's own choice rule.
 
     One record per N: T (the model's ``n_diffusion_steps``), N, the run's seed, returns, mean
     return and normalized score over ``n_episodes`` deterministic episodes, and the median latency
@@ -670,12 +673,19 @@ def evaluate_candidates(
     model = loaded.model
     if not hasattr(model.policy, "n_action_candidates"):
         raise ConfigError(f"{loaded.run_dir} is a {loaded.algo} run: N (n_action_candidates) is a DQS setting.")
+    if candidate_selection is not None:
+        from sb3_latent.dqs.policies import CANDIDATE_SELECTIONS
+
+        if candidate_selection not in CANDIDATE_SELECTIONS:
+            raise ConfigError(f"candidate_selection must be one of {CANDIDATE_SELECTIONS}, got {candidate_selection!r}.")
+        model.policy.candidate_selection = candidate_selection
     cache_path = loaded.run_dir / TN_EVAL_JSON
     saved: list[dict[str, Any]] = json.loads(cache_path.read_text()) if cache and cache_path.is_file() else []
     seed = loaded.seed + 20_000 if seed is None else seed
     records = []
     for n in map(int, Ns):
-        key = {"N": n, "n_episodes": n_episodes, "device": str(model.device), "eval_seed": seed}
+        key = {"N": n, "n_episodes": n_episodes, "device": str(model.device), "eval_seed": seed,
+               "selection": model.policy.candidate_selection}  # fmt: skip
         hit = next((r for r in saved if all(r.get(k) == v for k, v in key.items())), None)
         if hit is not None:
             records.append(hit)

@@ -186,12 +186,12 @@ def test_q_error_summary_groups_the_seeds_of_a_folder_in_env_reward_units():
     ]
     dqs, td3 = analysis.q_error_summary(results)
     assert (dqs["group"], dqs["runs"], td3["runs"]) == ("logs/dqs", 2, 1)
-    assert dqs["bias"] == pytest.approx(1.0) and dqs["bias_std"] == pytest.approx(np.std([4.0, -2.0], ddof=1))
+    assert dqs["bias"] == pytest.approx(1.0) and dqs["bias_std"] == pytest.approx(3.0)
     assert dqs["mean_return"] == pytest.approx(20.0) and dqs["mean_q"] == pytest.approx(21.0)  # / scale 0.5
     assert dqs["normalized_score"] == 3.0 and (dqs["overestimated_pct_min"], dqs["overestimated_pct_max"]) == (0, 100)
     assert np.isnan(td3["mean_q"]) and td3["bias"] == 3.0  # a reward shift: no env-unit Q or G
     md = analysis.q_error_summary_markdown([dqs, td3])
-    assert "| logs/dqs | td3 | 2 | 3.0 | 21 | 20 | +1 ± 4 | 3 | 50% (0-100) |" in md and "| - | - |" in md
+    assert "| logs/dqs | td3 | 2 | 3.0 | 21 | 20 | +1 ± 3 | 3 | 50% (0-100) |" in md and "| - | - |" in md
 
 
 def test_q_error_command_writes_one_table_of_all_runs(runs, tmp_path, capsys):
@@ -376,3 +376,15 @@ def csv_rows(path):
 
     with open(path, newline="") as f:
         yield from csv.DictReader(f)
+
+
+def test_candidate_selection_can_be_overridden_and_is_part_of_the_cache_key(runs):
+    soft = analysis.evaluate_candidates(runs["dqs"], [3], n_episodes=1, latency_repeats=2, device="cpu")
+    arg = analysis.evaluate_candidates(
+        runs["dqs"], [3], n_episodes=1, latency_repeats=2, device="cpu", candidate_selection="argmax"
+    )
+    assert soft[0]["selection"] == "softmax" and arg[0]["selection"] == "argmax"
+    with open(f"{runs['dqs']}/{analysis.TN_EVAL_JSON}") as f:
+        assert {(r["N"], r["selection"]) for r in json.load(f)} >= {(3, "softmax"), (3, "argmax")}
+    with pytest.raises(analysis.ConfigError, match="candidate_selection must be one of"):
+        analysis.evaluate_candidates(runs["dqs"], [3], n_episodes=1, device="cpu", candidate_selection="max")
