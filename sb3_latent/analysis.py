@@ -10,7 +10,8 @@
   variant per T) and of action candidates N (an inference setting: every trained model is
   evaluated with every N), as a T x N table of normalized score and per-step inference latency.
 
-    sb3-latent analyze q-error logs/plas/sb3-latent-hopper-mixed-v0_1 --n-episodes 10
+    sb3-latent analyze q-error logs/plas/sb3-latent-hopper-mixed-v0_* logs/td3/sb3-latent-hopper-mixed-v0_* \\
+        --n-episodes 10 --out benchmarks/results/q_error
     sb3-latent analyze phi-sweep --dataset sb3-latent/hopper/mixed-v0 --phis 0 0.05 0.1 0.2 0.5 \\
         --seeds 0 1 2 --n-timesteps 20000 -f logs/phi_sweep --out benchmarks/results/phi_sweep
     sb3-latent analyze dqs-tn --dataset sb3-latent/hopper/mixed-v0 --T 2 5 10 --N 1 10 50 \\
