@@ -35,9 +35,10 @@ def softmax_peakedness(run_dir: str, n: int, n_states: int = 200) -> dict[str, f
     policy = loaded.model.policy
     data = load(loaded.dataset)
     idx = np.random.default_rng(0).choice(len(data), min(n_states, len(data)), replace=False)
-    s = policy.obs_normalizer(th.as_tensor(data.observations[idx], dtype=th.float32))
-    actions = policy.diffusion.sample(policy.ema_actor, s, n_candidates=n, noise_scale=policy.action_noise_scale)
-    q = policy.critic_target.q_min(s.repeat_interleave(n, 0), actions.reshape(len(idx) * n, -1)).view(len(idx), n)
+    obs = th.as_tensor(data.observations[idx], dtype=th.float32)
+    actions = policy.sample_candidates(obs, n)  # (B, N, action_dim), as predict draws them
+    s = policy.obs_normalizer(obs).repeat_interleave(n, 0)
+    q = policy.critic_target.q_min(s, actions.reshape(len(idx) * n, -1)).view(len(idx), n)
     p = F.softmax(q / policy.selection_temperature, dim=1)
     return {
         "spread": float((q.max(1).values - q.min(1).values).median()),

@@ -409,7 +409,8 @@ def q_error_rows(results: Sequence[QErrorResult]) -> list[dict[str, Any]]:
     for r in results:
         row: dict[str, Any] = {
             "run_dir": r.run_dir, "algo": r.algo, "dataset": r.dataset, "critic": r.critic,
-            "gamma": r.gamma, "reward_scale": r.reward_scale, "reward_shift": r.reward_shift, "n_episodes": r.n_episodes, "n_steps": r.n_steps, "n_steps_used": r.n_steps_used,
+            "gamma": r.gamma, "reward_scale": r.reward_scale, "reward_shift": r.reward_shift,
+            "n_episodes": r.n_episodes, "n_steps": r.n_steps, "n_steps_used": r.n_steps_used,
             "normalized_score": r.normalized_score,
         }  # fmt: skip
         for which in ("min", "q1"):
@@ -430,18 +431,18 @@ def q_error_summary(results: Sequence[QErrorResult]) -> list[dict[str, Any]]:
         groups.setdefault((str(Path(r.run_dir).parent), r.dataset), []).append(r)
     rows = []
     for (group, dataset), rs in groups.items():
-        per_run = [(r.stats["min"], r.reward_scale, r.reward_shift == 0) for r in rs]
-        bias = [m["bias"] / k for m, k, _ in per_run]
-        over = [100 * m["overestimated_fraction"] for m, _, _ in per_run]
-        no_shift = all(ok for *_, ok in per_run)
+        # per run, in env reward units: mean Q, mean G, bias, RMSE
+        env_units = np.array([[r.stats["min"][k] / r.reward_scale for k in ("mean_q", "mean_return", "bias", "rmse")] for r in rs])
+        over = [100 * r.stats["min"]["overestimated_fraction"] for r in rs]
+        shifted = any(r.reward_shift != 0 for r in rs)
         scores = [r.normalized_score for r in rs if r.normalized_score is not None]
         rows.append({
             "group": group, "algo": rs[0].algo, "dataset": dataset, "runs": len(rs),
             "normalized_score": float(np.mean(scores)) if scores else float("nan"),
-            "mean_q": float(np.mean([m["mean_q"] / k for m, k, _ in per_run])) if no_shift else float("nan"),
-            "mean_return": float(np.mean([m["mean_return"] / k for m, k, _ in per_run])) if no_shift else float("nan"),
-            "bias": float(np.mean(bias)), "bias_std": float(np.std(bias)),
-            "rmse": float(np.mean([m["rmse"] / k for m, k, _ in per_run])),
+            "mean_q": float("nan") if shifted else float(env_units[:, 0].mean()),
+            "mean_return": float("nan") if shifted else float(env_units[:, 1].mean()),
+            "bias": float(env_units[:, 2].mean()), "bias_std": float(env_units[:, 2].std()),
+            "rmse": float(env_units[:, 3].mean()),
             "overestimated_pct": float(np.mean(over)), "overestimated_pct_min": min(over), "overestimated_pct_max": max(over),
         })  # fmt: skip
     return rows
@@ -910,7 +911,7 @@ def _analyze_parser(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--tail-weight", type=float, default=0.01, help="largest gamma^(T-t) kept with --truncation drop")
     q.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     q.add_argument("--no-plot", action="store_true", help="no scatter PNG")
-    q.add_argument("--out", default=None, metavar="DIR", help="also write the runs' table as DIR/q_error.md and .csv")
+    q.add_argument("--out", default=None, metavar="DIR", help="also write the runs' table and per-folder summary: DIR/q_error.md, q_error.csv, q_error_summary.csv")
     q.set_defaults(func=_run_q_error)
 
     phi = analyses.add_parser(
