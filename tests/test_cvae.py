@@ -181,3 +181,64 @@ def test_train_cvae_stops_on_nan():
 def test_train_cvae_on_cuda():
     cvae = train_cvae(_toy_data(100), n_steps=20, hidden_sizes=(8,), progress_bar=False, device="cuda")
     assert cvae.obs_mean.device.type == "cuda"
+
+
+def _v1_file(cvae: ConditionalVAE, path) -> None:
+    """Write ``cvae`` as format 1 did: the statistics as top-level ``obs_mean`` / ``obs_std`` tensors."""
+    old_names = {"obs_normalizer.mean": "obs_mean", "obs_normalizer.std": "obs_std"}
+    tensors = {old_names.get(k, k): v.detach().clone().contiguous() for k, v in cvae.state_dict().items()}
+    assert {"obs_mean", "obs_std"} <= set(tensors) and not any(k.startswith("obs_normalizer") for k in tensors)
+    metadata = {"format": "sb3_latent.ConditionalVAE", "format_version": "1", "config": json.dumps(cvae.config)}
+    save_file(tensors, str(path), metadata=metadata)
+
+
+def test_format_1_files_load_exactly(tmp_path):
+    th.manual_seed(0)
+    cvae = ConditionalVAE(4, 2, hidden_sizes=(16, 8), obs_mean=np.arange(4.0) - 1.5, obs_std=np.arange(1.0, 5.0))
+    _v1_file(cvae, tmp_path / "v1.safetensors")
+    loaded = ConditionalVAE.load(tmp_path / "v1.safetensors")
+    assert th.equal(loaded.obs_mean, cvae.obs_mean) and th.equal(loaded.obs_std, cvae.obs_std)
+    obs, act, z = th.randn(6, 4) * 3, th.rand(6, 2) * 2 - 1, th.randn(6, 4)
+    with th.no_grad():
+        assert th.equal(loaded.decode(obs, z), cvae.decode(obs, z))
+        assert th.equal(loaded.encode_mean(obs, act), cvae.encode_mean(obs, act))
+    # saving again writes the current format, under the normaliser's names
+    loaded.save(tmp_path / "v2.safetensors")
+    with safe_open(str(tmp_path / "v2.safetensors"), framework="pt") as f:
+        assert f.metadata()["format_version"] == "2"
+        assert {"obs_normalizer.mean", "obs_normalizer.std"} <= set(f.keys()) and "obs_mean" not in f.keys()
+
+
+def test_old_statistics_keys_load_inside_a_parent_module():
+    from sb3_latent.plas.decoding import LatentActionDecoder
+
+    cvae = ConditionalVAE(3, 1, hidden_sizes=(8,), obs_mean=np.ones(3), obs_std=np.full(3, 2.0))
+    old_state = {
+        k.replace("obs_normalizer.mean", "obs_mean").replace("obs_normalizer.std", "obs_std"): v
+        for k, v in LatentActionDecoder(cvae).state_dict().items()
+    }
+    assert "cvae.obs_mean" in old_state  # e.g. a PLAS policy saved before format 2
+    target = LatentActionDecoder(ConditionalVAE(3, 1, hidden_sizes=(8,)))
+    target.load_state_dict(old_state)
+    assert th.equal(target.cvae.obs_mean, cvae.obs_mean) and th.equal(target.cvae.obs_std, cvae.obs_std)
+
+
+def test_newer_format_is_refused(tmp_path):
+    cvae = ConditionalVAE(2, 1, hidden_sizes=(8,))
+    metadata = {"format": "sb3_latent.ConditionalVAE", "format_version": "99", "config": json.dumps(cvae.config)}
+    save_file({k: v.contiguous() for k, v in cvae.state_dict().items()}, str(tmp_path / "f.safetensors"), metadata=metadata)
+    with pytest.raises(ValueError, match="format 99.*upgrade sb3-latent"):
+        ConditionalVAE.load(tmp_path / "f.safetensors")
+
+
+def test_the_cvae_normalises_with_the_one_obs_normalizer():
+    from sb3_latent.data import ObsNormalizer as DataObsNormalizer
+    from sb3_latent.models.normalization import ObsNormalizer
+
+    assert DataObsNormalizer is ObsNormalizer
+    cvae = ConditionalVAE(2, 1, hidden_sizes=(8,))
+    assert isinstance(cvae.obs_normalizer, ObsNormalizer)
+    cvae.set_observation_stats(np.array([1.0, 2.0]), np.array([2.0, 4.0]))
+    assert th.equal(cvae.normalize(th.tensor([[3.0, 6.0]])), th.tensor([[1.0, 1.0]]))
+    with pytest.raises(RuntimeError):
+        cvae.set_observation_stats(np.zeros(3), np.ones(3))

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import pickle
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -221,3 +224,132 @@ def test_a_gymnasium_robotics_maze_round_trips_through_flattening(minari_root):
     for t in range(10):
         obs, *_ = env.step(data.actions[t])
         np.testing.assert_allclose(obs, data.next_observations[t], rtol=1e-5, atol=1e-6)
+
+
+# ---- one home per idea: scores, the dataset's env, space helpers ----------------------------------
+def test_normalized_score_values_and_score_fns(pendulum_id, dict_id):
+    scores = sd.normalized_score(np.array([-1500.0, -150.0, -825.0, 0.0]), -1500.0, -150.0)
+    assert scores.dtype == np.float64
+    np.testing.assert_allclose(scores, [0.0, 100.0, 50.0, 100.0 * 1500.0 / 1350.0])
+    assert sd.normalized_score(3.0, 1.0, 5.0) == pytest.approx(50.0)
+    assert sd.make_score_fn(None, 1.0) is None and sd.make_score_fn(0.0, None) is None
+    fn = sd.make_score_fn(0, 10)
+    assert fn is not None
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(fn))([5.0, 20.0]), [50.0, 200.0])
+    # the dataset's references, read without loading the data, give the dataset's own scores
+    data = sd.load(pendulum_id)
+    from_meta = sd.dataset_score_fn(pendulum_id)
+    assert from_meta is not None
+    returns = np.array([-1200.0, -300.0])
+    np.testing.assert_array_equal(from_meta(returns), data.normalized_score(returns))
+    np.testing.assert_array_equal(data.to_replay_buffer("cpu").score_fn(returns), data.normalized_score(returns))
+    assert sd.dataset_score_fn(dict_id) is None
+
+
+def test_dataset_env_builds_the_data_env_without_reading_episodes(pendulum_id, dict_id, monkeypatch):
+    data = sd.load(dict_id)
+    from minari.dataset.minari_storage import MinariStorage
+
+    def no_episodes(*args, **kwargs):
+        raise AssertionError("dataset_env read the episodes")
+
+    monkeypatch.setattr(MinariStorage, "get_episodes", no_episodes)
+    env = sd.dataset_env(dict_id)
+    assert isinstance(env, gym.wrappers.FlattenObservation)
+    assert env.observation_space.shape == data.observation_space.shape and env.action_space == data.action_space
+    # the same env as OfflineData.make_env: same observations from the same seed
+    np.testing.assert_array_equal(env.reset(seed=4)[0], data.make_env().reset(seed=4)[0])
+    assert not isinstance(sd.dataset_env(pendulum_id), gym.wrappers.FlattenObservation)
+    assert sd.dataset_env(pendulum_id, env_id="Pendulum-v1", g=5.0).unwrapped.g == 5.0
+    assert sd.dataset_env(pendulum_id, eval_env=False).spec.id == "Pendulum-v1"
+
+
+def test_dataset_env_with_other_spaces_is_rejected(pendulum_id):
+    with pytest.raises(DatasetError, match="spaces do not match test/pendulum/random-v0") as err:
+        sd.dataset_env(pendulum_id, env_id="MountainCarContinuous-v0")
+    msg = str(err.value)  # names both sides
+    assert "the env has 2 dims" in msg and "the dataset 3" in msg and "Box(-2.0, 2.0, (1,), float32)" in msg
+
+
+def _minari_from_buffers(dataset_id, obs_dim, env):
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    rng = np.random.default_rng(0)
+    episode = EpisodeBuffer(
+        observations=list(rng.uniform(-1, 1, (4, obs_dim)).astype(np.float32)),
+        actions=list(rng.uniform(-2, 2, (3, 1)).astype(np.float32)),
+        rewards=[0.0] * 3, terminations=[False] * 3, truncations=[False, False, True],
+    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # Minari's reminders to name an author, a description...
+        minari.create_dataset_from_buffers(
+            dataset_id, [episode], env=env, observation_space=spaces.Box(-1, 1, (obs_dim,), np.float32),
+            action_space=spaces.Box(-2, 2, (1,), np.float32),
+        )
+    return dataset_id
+
+
+def test_dataset_env_whose_recorded_env_does_not_match_is_rejected(minari_root):
+    dataset_id = _minari_from_buffers("test/pendulum/wrong-obs-v0", 4, "Pendulum-v1")
+    with pytest.raises(DatasetError, match=r"observations: the env has 3 dims .*, the dataset 4"):
+        sd.dataset_env(dataset_id)
+    with pytest.raises(DatasetError, match="observations: the env has 3 dims"):
+        sd.load(dataset_id).make_env()
+
+
+def test_dataset_without_an_env_needs_an_env_id(minari_root):
+    dataset_id = _minari_from_buffers("test/none/no-env-v0", 3, None)
+    for make in (lambda **kw: sd.dataset_env(dataset_id, **kw), lambda **kw: sd.load(dataset_id).make_env(**kw)):
+        with pytest.raises(DatasetError, match=r"test/none/no-env-v0 records no environment; pass env_id="):
+            make()
+        assert make(env_id="Pendulum-v1").observation_space.shape == (3,)
+
+
+def _dict_space():
+    return spaces.Dict({
+        "pos": spaces.Box(-1, 1, (2, 2), np.float64),
+        "mode": spaces.Discrete(3, start=1),
+        "bits": spaces.MultiBinary(2),
+        "grid": spaces.MultiDiscrete([2, 3]),
+        "pair": spaces.Tuple((spaces.Discrete(2), spaces.Box(0, 1, (1,), np.float32))),
+    })
+
+
+def test_flattening_matches_gymnasium_one_and_batched():
+    from sb3_latent.data.spaces import flatten_observations, needs_flattening
+
+    space = _dict_space()
+    space.seed(0)
+    samples = [space.sample() for _ in range(5)]
+    expected = np.stack([spaces.flatten(space, s) for s in samples]).astype(np.float32)
+    batch = {k: np.stack([s[k] for s in samples]) for k in ("pos", "mode", "bits", "grid")}
+    batch["pair"] = (np.array([s["pair"][0] for s in samples]), np.stack([s["pair"][1] for s in samples]))
+    np.testing.assert_array_equal(sd.flatten_batch(space, batch), expected)
+    one, single = flatten_observations(space, samples[0])
+    assert single and one.dtype == np.float32
+    np.testing.assert_array_equal(one, expected[:1])
+    many, single = flatten_observations(space, batch)
+    assert not single
+    np.testing.assert_array_equal(many, expected)
+    flat = sd.flat_observation_space(space)
+    assert flat.shape == (expected.shape[1],) and flat.dtype == np.float32 and flat.contains(expected[0])
+    box = spaces.Box(-1, 1, (3,))
+    assert needs_flattening(space) and needs_flattening(spaces.Box(-1, 1, (2, 2))) and not needs_flattening(box)
+    rows, single = flatten_observations(box, np.zeros((4, 3)))
+    assert rows.shape == (4, 3) and not single and flatten_observations(box, np.zeros(3))[1]
+    with pytest.raises(DatasetError, match="cannot be flattened"):
+        sd.flatten_batch(spaces.Text(4), ["ab"])
+
+
+def test_action_scaling_round_trips_and_clips():
+    from sb3_latent.data.spaces import scale_action, unscale_action
+
+    space = spaces.Box(np.array([0.0, -2.0], np.float32), np.array([4.0, 2.0], np.float32))
+    actions = np.array([[0.0, -2.0], [4.0, 2.0], [1.0, 0.5]], np.float32)
+    scaled = scale_action(space, actions)
+    np.testing.assert_allclose(scaled, [[-1, -1], [1, 1], [-0.5, 0.25]])
+    back = unscale_action(space, scaled)
+    assert back.dtype == np.float32
+    np.testing.assert_allclose(back, actions, atol=1e-6)
+    np.testing.assert_array_equal(unscale_action(space, np.array([[-1.5, 3.0]])), [[0.0, 2.0]])  # clipped

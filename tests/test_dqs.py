@@ -115,6 +115,16 @@ def test_argmax_picks_the_best_candidate(data):
     assert th.allclose(chosen, candidates[th.arange(4), q.argmax(dim=1)])
 
 
+def test_deterministic_acting_draws_the_deterministic_candidates(data):
+    model = DQS("DiffusionPolicy", Bandit(), dataset=data, n_action_candidates=8, policy_kwargs=TINY, seed=0)
+    obs = th.as_tensor(data.observations[:5])
+    with th.no_grad():
+        chosen = model.policy._predict(obs, deterministic=True)
+        candidates = model.policy.sample_candidates(obs, deterministic=True)  # re-seeded: the same draws
+    assert candidates.shape == (5, 8, 2)
+    assert all((candidates[i] == chosen[i]).all(dim=1).any() for i in range(5))
+
+
 def test_observations_and_rewards_are_normalised_from_the_dataset(data):
     model = DQS("DiffusionPolicy", Bandit(), dataset=data, policy_kwargs=TINY)
     assert np.allclose(model.policy.obs_normalizer.mean.numpy(), data.obs_mean)

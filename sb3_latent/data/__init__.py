@@ -4,14 +4,16 @@ from sb3_latent.data.buffer import OfflineReplayBuffer
 from sb3_latent.data.dataset import (
     BUNDLED_DATASETS,
     DEFAULT_DATASET,
-    DatasetError,
     OfflineData,
-    flat_observation_space,
-    flatten_batch,
+    dataset_env,
+    dataset_score_fn,
     load,
     open_minari,
 )
+from sb3_latent.data.errors import DatasetError
 from sb3_latent.data.normalization import NormalizedFlattenExtractor, ObsNormalizer, normalization_policy_kwargs
+from sb3_latent.data.scores import make_score_fn, normalized_score
+from sb3_latent.data.spaces import flat_observation_space, flatten_batch
 
 __all__ = [
     "BUNDLED_DATASETS",
@@ -21,9 +23,13 @@ __all__ = [
     "ObsNormalizer",
     "OfflineData",
     "OfflineReplayBuffer",
+    "dataset_env",
+    "dataset_score_fn",
     "flat_observation_space",
     "flatten_batch",
     "load",
+    "make_score_fn",
     "normalization_policy_kwargs",
+    "normalized_score",
     "open_minari",
 ]

@@ -13,6 +13,9 @@ from stable_baselines3.common.type_aliases import ReplayBufferSamples
 from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_latent.data.scores import make_score_fn
+from sb3_latent.data.spaces import scale_action
+
 if TYPE_CHECKING:  # pragma: no cover
     from sb3_latent.data.dataset import OfflineData
 
@@ -66,15 +69,14 @@ class OfflineReplayBuffer(ReplayBuffer):
         if actions.shape[1] != int(np.prod(action_space.shape)):
             raise ValueError(f"actions have {actions.shape[1]} dims, action_space {action_space} has {action_space.shape}")
         buffer = cls(len(data), data.observation_space, action_space, device=device)
-        low, high = action_space.low, action_space.high
         buffer.observations[:, 0] = data.observations
         buffer.next_observations[:, 0] = data.next_observations
-        buffer.actions[:, 0] = 2.0 * (actions - low) / (high - low) - 1.0
+        buffer.actions[:, 0] = scale_action(action_space, actions)
         buffer.rewards[:, 0] = data.rewards
         buffer.dones[:, 0] = data.dones
         buffer.timeouts[:, 0] = data.timeouts
         buffer.pos, buffer.full = 0, True
-        buffer.score_fn = data.normalized_score if data.has_ref_scores else None
+        buffer.score_fn = make_score_fn(data.ref_min_score, data.ref_max_score)
         buffer.refresh_tensors()
         return buffer
 

@@ -9,7 +9,9 @@ NumPy operation per episode and field (never one per transition).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -17,6 +19,10 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+from sb3_latent.data.errors import DatasetError
+from sb3_latent.data.scores import make_score_fn, normalized_score
+from sb3_latent.data.spaces import flat_observation_space, flatten_batch, flatten_env, scale_action
 
 if TYPE_CHECKING:  # pragma: no cover
     import minari
@@ -29,55 +35,6 @@ BUNDLED_DATASETS: dict[str, str] = {
 }
 BUNDLED_DIR = Path(__file__).resolve().parent.parent / "datasets"
 DEFAULT_DATASET = "sb3-latent/hopper/mixed-v0"
-
-
-class DatasetError(ValueError):
-    """A dataset cannot be used as it is (empty, NaN, actions outside the space, wrong spaces)."""
-
-
-# ----------------------------------------------------------------------------------------------
-# Flattening, batched and identical to ``gymnasium.spaces.flatten`` / ``FlattenObservation``
-# ----------------------------------------------------------------------------------------------
-def flatten_batch(space: spaces.Space, batch: Any) -> np.ndarray:
-    """Flatten a batch of observations of ``space`` to ``(n, flatdim)`` float32.
-
-    Matches ``gymnasium.spaces.flatten`` (and so ``gymnasium.wrappers.FlattenObservation``)
-    element by element: Dict and Tuple sub-spaces are concatenated in the space's own key order,
-    Discrete and MultiDiscrete become one-hot vectors, Box and MultiBinary are raveled.
-    """
-    if isinstance(space, (spaces.Box, spaces.MultiBinary)):
-        arr = np.asarray(batch)
-        return arr.reshape(arr.shape[0], -1).astype(np.float32, copy=False)
-    if isinstance(space, spaces.Discrete):
-        idx = np.asarray(batch, dtype=np.int64).reshape(-1) - int(space.start)
-        out = np.zeros((idx.shape[0], int(space.n)), dtype=np.float32)
-        out[np.arange(idx.shape[0]), idx] = 1.0
-        return out
-    if isinstance(space, spaces.MultiDiscrete):
-        arr = np.asarray(batch, dtype=np.int64).reshape(np.asarray(batch).shape[0], -1)
-        nvec, start = space.nvec.reshape(-1), space.start.reshape(-1)
-        offsets = np.concatenate([[0], np.cumsum(nvec)[:-1]])
-        out = np.zeros((arr.shape[0], int(nvec.sum())), dtype=np.float32)
-        rows = np.repeat(np.arange(arr.shape[0]), arr.shape[1])
-        out[rows, (arr - start + offsets).reshape(-1)] = 1.0
-        return out
-    if isinstance(space, spaces.Dict):
-        return np.concatenate([flatten_batch(sub, batch[key]) for key, sub in space.spaces.items()], axis=1)
-    if isinstance(space, spaces.Tuple):
-        return np.concatenate([flatten_batch(sub, part) for sub, part in zip(space.spaces, batch, strict=False)], axis=1)
-    raise DatasetError(
-        f"Observation space {space} cannot be flattened into a vector; sb3-latent supports Box, "
-        "Discrete, MultiDiscrete, MultiBinary and Dict/Tuple of those."
-    )
-
-
-def flat_observation_space(space: spaces.Space) -> spaces.Box:
-    """The Box that :func:`flatten_batch` maps ``space`` into (float32)."""
-    if isinstance(space, spaces.Box) and len(space.shape) == 1:
-        return spaces.Box(space.low.astype(np.float32), space.high.astype(np.float32), dtype=np.float32)
-    flat = spaces.flatten_space(space)
-    assert isinstance(flat, spaces.Box)
-    return spaces.Box(flat.low.astype(np.float32), flat.high.astype(np.float32), dtype=np.float32)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -233,27 +190,7 @@ class OfflineData:
 
     def check_spaces(self, observation_space: spaces.Space, action_space: spaces.Space, what: str = "env") -> None:
         """Raise :class:`DatasetError` unless an env/model with these spaces can use this data."""
-        obs_dim = spaces.flatdim(observation_space)
-        msgs = []
-        if obs_dim != self.observation_space.shape[0]:
-            msgs.append(
-                f"observations: the {what} has {obs_dim} dims ({observation_space}), the dataset "
-                f"{self.observation_space.shape[0]}"
-            )
-        if not isinstance(action_space, spaces.Box):
-            msgs.append(f"actions: the {what} has {action_space}, sb3-latent needs a Box")
-        elif action_space.shape != self.action_space.shape or not (
-            np.allclose(action_space.low, self.action_space.low) and np.allclose(action_space.high, self.action_space.high)
-        ):
-            msgs.append(
-                f"actions: the {what} has {action_space}, the dataset {self.action_space}"
-            )
-        if msgs:
-            raise DatasetError(
-                f"The {what}'s spaces do not match {self.dataset_id or 'the dataset'}: " + "; ".join(msgs)
-                + ". Build the env with data.make_env() (it flattens Dict observations) or use the env id the "
-                "dataset was recorded on."
-            )
+        _check_spaces(observation_space, action_space, self.observation_space, self.action_space, self.dataset_id, what)
 
     # -- views ----------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -288,8 +225,7 @@ class OfflineData:
 
     def scaled_actions(self) -> np.ndarray:
         """Actions mapped to [-1, 1] as SB3's ``policy.scale_action`` maps them, (N, act_dim)."""
-        low, high = self.action_space.low, self.action_space.high
-        return (2.0 * (self.actions - low) / (high - low) - 1.0).astype(np.float32)
+        return scale_action(self.action_space, self.actions).astype(np.float32)
 
     @property
     def dones(self) -> np.ndarray:
@@ -331,28 +267,18 @@ class OfflineData:
                 "score exists. Record it with reference scores (sb3-latent collect --ref-min-score/--ref-max-score, "
                 "or --ref-episodes to measure them) or report raw returns."
             )
-        lo, hi = float(self.ref_min_score), float(self.ref_max_score)  # type: ignore[arg-type]
-        return 100.0 * (np.asarray(returns, dtype=np.float64) - lo) / (hi - lo)
+        return normalized_score(returns, self.ref_min_score, self.ref_max_score)  # type: ignore[arg-type]
 
     def make_env(self, eval_env: bool = True, env_id: str | None = None, **kwargs: Any) -> gym.Env:
         """The env to evaluate on: the dataset's eval env (or ``env_id``), Dict observations flattened.
 
         The observations of the returned env are flattened exactly as the dataset's, so a policy
-        trained on this data acts in it unchanged.
+        trained on this data acts in it unchanged (see :func:`dataset_env`, which builds it
+        without loading the data).
         """
-        if env_id is not None:
-            env = gym.make(env_id, **kwargs)
-        else:
-            spec = (self.eval_env_spec if eval_env else None) or self.env_spec
-            if spec is None:
-                raise ValueError(
-                    f"{self.dataset_id or 'This dataset'} records no environment; pass env_id=... to make_env()."
-                )
-            env = gym.make(spec, **kwargs)
-        if not (isinstance(env.observation_space, spaces.Box) and len(env.observation_space.shape) == 1):
-            env = gym.wrappers.FlattenObservation(env)
-        self.check_spaces(env.observation_space, env.action_space, what="env")
-        return env
+        spec = (self.eval_env_spec if eval_env else None) or self.env_spec
+        recorded = functools.partial(gym.make, spec) if spec is not None else None
+        return _env_for_data(recorded, env_id, self.observation_space, self.action_space, self.dataset_id, **kwargs)
 
     def normalization_policy_kwargs(self, **policy_kwargs: Any) -> dict[str, Any]:
         """SB3 ``policy_kwargs`` whose features extractor z-scores observations with this data's stats."""
@@ -387,6 +313,66 @@ def _check_action_space(action_space: spaces.Space, dataset_id: str | None = Non
             f"{dataset_id or 'The dataset'} has an unbounded action space {action_space}; SB3 scales actions "
             "to [-1, 1] and needs finite bounds. Declare the bounds the behaviour policy used."
         )
+
+
+def _check_spaces(
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    data_observation_space: spaces.Box,
+    data_action_space: spaces.Box,
+    dataset_id: str | None,
+    what: str = "env",
+) -> None:
+    """Raise :class:`DatasetError` unless an env/model with the first two spaces can use data with the last two.
+
+    Observations must have as many dims as the data's (flat) ones; actions must be the same Box.
+    """
+    obs_dim = spaces.flatdim(observation_space)
+    msgs = []
+    if obs_dim != data_observation_space.shape[0]:
+        msgs.append(
+            f"observations: the {what} has {obs_dim} dims ({observation_space}), the dataset "
+            f"{data_observation_space.shape[0]}"
+        )
+    if not isinstance(action_space, spaces.Box):
+        msgs.append(f"actions: the {what} has {action_space}, sb3-latent needs a Box")
+    elif action_space.shape != data_action_space.shape or not (
+        np.allclose(action_space.low, data_action_space.low) and np.allclose(action_space.high, data_action_space.high)
+    ):
+        msgs.append(f"actions: the {what} has {action_space}, the dataset {data_action_space}")
+    if msgs:
+        raise DatasetError(
+            f"The {what}'s spaces do not match {dataset_id or 'the dataset'}: " + "; ".join(msgs)
+            + ". Build the env with data.make_env() (it flattens Dict observations) or use the env id the "
+            "dataset was recorded on."
+        )
+
+
+def _env_for_data(
+    recorded: Callable[..., gym.Env] | None,
+    env_id: str | None,
+    data_observation_space: spaces.Box,
+    data_action_space: spaces.Box,
+    dataset_id: str | None,
+    **kwargs: Any,
+) -> gym.Env:
+    """``gym.make(env_id)``, else the recorded env ``recorded(**kwargs)``; flattened and checked against the data."""
+    if env_id is not None:
+        env = gym.make(env_id, **kwargs)
+    elif recorded is None:
+        raise DatasetError(
+            f"{dataset_id or 'This dataset'} records no environment; pass env_id=... (the Gymnasium id "
+            "of the env the data was recorded on)."
+        )
+    else:
+        env = recorded(**kwargs)
+    env = flatten_env(env)
+    try:
+        _check_spaces(env.observation_space, env.action_space, data_observation_space, data_action_space, dataset_id)
+    except DatasetError:
+        env.close()
+        raise
+    return env
 
 
 # ----------------------------------------------------------------------------------------------
@@ -445,3 +431,30 @@ def load(dataset_id: str = DEFAULT_DATASET, download: bool = False) -> OfflineDa
 def open_minari(dataset_id: str, download: bool = False) -> minari.MinariDataset:
     """The underlying :class:`minari.MinariDataset` (for its metadata or episode iterators)."""
     return _open_minari(dataset_id, download)
+
+
+def dataset_env(dataset_id: str, env_id: str | None = None, eval_env: bool = True, **env_kwargs: Any) -> gym.Env:
+    """The env of a dataset, built without reading its episodes; Dict observations flattened.
+
+    The dataset's evaluation env (``eval_env=True``, falling back to its recording env) or its
+    recording env, through Minari's ``recover_environment``; or ``gym.make(env_id, **env_kwargs)``
+    when ``env_id`` is given. Its observations are flattened exactly as :func:`load` flattens the
+    dataset's, so a policy trained on the data acts in it unchanged.
+
+    :raises DatasetError: when the dataset records no env and no ``env_id`` is given, or when the
+        env's spaces do not match the dataset's.
+    """
+    dataset = _open_minari(dataset_id, download=False)
+    _check_action_space(dataset.action_space, dataset_id)
+    has_env = dataset.env_spec is not None or (eval_env and getattr(dataset, "_eval_env_spec", None) is not None)
+    recorded = functools.partial(dataset.recover_environment, eval_env=eval_env) if has_env else None
+    return _env_for_data(
+        recorded, env_id, flat_observation_space(dataset.observation_space), dataset.action_space, dataset_id, **env_kwargs
+    )
+
+
+def dataset_score_fn(dataset_id: str) -> Callable[[float | np.ndarray], np.ndarray] | None:
+    """Raw env returns -> normalized scores with the dataset's reference scores (read from its
+    metadata, not its episodes), or None when it records none. See :func:`normalized_score`."""
+    meta = _open_minari(dataset_id, download=False).storage.metadata
+    return make_score_fn(meta.get("ref_min_score"), meta.get("ref_max_score"))

@@ -10,33 +10,17 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
+from sb3_latent.models.normalization import ObsNormalizer
+
 if TYPE_CHECKING:  # pragma: no cover
     from sb3_latent.data.dataset import OfflineData
 
-
-class ObsNormalizer(nn.Module):
-    """``obs -> (obs - mean) / std`` with fixed statistics, shapes (..., obs_dim) -> (..., obs_dim)."""
-
-    mean: th.Tensor
-    std: th.Tensor
-
-    def __init__(self, mean: np.ndarray | th.Tensor | list, std: np.ndarray | th.Tensor | list):
-        super().__init__()
-        self.register_buffer("mean", th.as_tensor(np.asarray(mean, dtype=np.float32)))
-        self.register_buffer("std", th.as_tensor(np.asarray(std, dtype=np.float32)))
-
-    @classmethod
-    def identity(cls, obs_dim: int) -> ObsNormalizer:
-        return cls(np.zeros(obs_dim), np.ones(obs_dim))
-
-    def forward(self, obs: th.Tensor) -> th.Tensor:
-        return (obs - self.mean) / self.std
+__all__ = ["NormalizedFlattenExtractor", "ObsNormalizer", "normalization_policy_kwargs"]
 
 
 class NormalizedFlattenExtractor(BaseFeaturesExtractor):

@@ -252,8 +252,7 @@ class DiffusionPolicy(BasePolicy):
 
     def set_obs_stats(self, mean: Any, std: Any) -> None:
         """Set the observation mean/std the networks z-score their inputs with."""
-        self.obs_normalizer.mean.copy_(th.as_tensor(mean, dtype=th.float32).reshape(-1))
-        self.obs_normalizer.std.copy_(th.as_tensor(std, dtype=th.float32).reshape(-1))
+        self.obs_normalizer.set_stats(mean, std)
 
     def set_training_mode(self, mode: bool) -> None:
         self.actor.train(mode)
@@ -267,28 +266,33 @@ class DiffusionPolicy(BasePolicy):
             self._generators[device] = th.Generator(device=device)
         return self._generators[device].manual_seed(self.deterministic_seed)
 
+    def _draw_candidates(
+        self, obs: th.Tensor, n_candidates: int, deterministic: bool
+    ) -> tuple[th.Tensor, th.Tensor, th.Generator | None]:
+        """Raw observations (B, ...) -> (normalised obs (B, obs_dim), EMA-denoiser samples
+        (B, n_candidates, action_dim) in [-1, 1], the generator drawn from: None for torch's global RNG)."""
+        s = self.obs_normalizer(obs.float().reshape(obs.shape[0], -1))
+        generator = self._generator(s.device, deterministic)
+        actions = self.diffusion.sample(
+            self.ema_actor, s, n_candidates=n_candidates, noise_scale=self.action_noise_scale, generator=generator
+        )
+        return s, actions, generator
+
     def sample_candidates(
         self, obs: th.Tensor, n_candidates: int | None = None, deterministic: bool = False
     ) -> th.Tensor:
         """Raw observations (B, obs_dim) -> EMA-denoiser samples (B, N, action_dim) in [-1, 1]."""
-        s = self.obs_normalizer(obs.float().reshape(obs.shape[0], -1))
         n = self.n_action_candidates if n_candidates is None else n_candidates
-        generator = self._generator(s.device, deterministic)
-        return self.diffusion.sample(
-            self.ema_actor, s, n_candidates=n, noise_scale=self.action_noise_scale, generator=generator
-        )
+        return self._draw_candidates(obs, n, deterministic)[1]
 
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         assert isinstance(observation, th.Tensor)
-        s = self.obs_normalizer(observation.float().reshape(observation.shape[0], -1))
-        batch, n = s.shape[0], self.n_action_candidates
-        generator = self._generator(s.device, deterministic)
-        actions = self.diffusion.sample(
-            self.ema_actor, s, n_candidates=n, noise_scale=self.action_noise_scale, generator=generator
-        )
+        n = self.n_action_candidates
+        s, actions, generator = self._draw_candidates(observation, n, deterministic)
+        batch = s.shape[0]
         if n == 1:
             return actions[:, 0]
         q = self.critic_target.q_min(s.repeat_interleave(n, dim=0), actions.reshape(batch * n, -1))

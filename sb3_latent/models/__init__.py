@@ -1,6 +1,15 @@
-"""Plain torch modules, testable without SB3: the CVAE of PLAS and the diffusion model of DQS."""
+"""Plain torch modules, testable without SB3: the CVAE of PLAS, the diffusion model of DQS, the obs normaliser."""
 
 from sb3_latent.models.cvae import ConditionalVAE, train_cvae
 from sb3_latent.models.diffusion import GaussianDiffusion, NoisePredictor, SinusoidalTimeEmbedding, make_schedule
+from sb3_latent.models.normalization import ObsNormalizer
 
-__all__ = ["ConditionalVAE", "GaussianDiffusion", "NoisePredictor", "SinusoidalTimeEmbedding", "make_schedule", "train_cvae"]
+__all__ = [
+    "ConditionalVAE",
+    "GaussianDiffusion",
+    "NoisePredictor",
+    "ObsNormalizer",
+    "SinusoidalTimeEmbedding",
+    "make_schedule",
+    "train_cvae",
+]

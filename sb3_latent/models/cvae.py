@@ -6,8 +6,8 @@ reference code (itself BCQ's VAE).
 
 The model works in SB3's *scaled* action units: actions in [-1, 1] (``policy.scale_action``), so
 ``max_action`` is 1 by default and the decoder ends in ``tanh``. It takes *raw* observations and
-normalises them itself with the ``obs_mean`` / ``obs_std`` buffers (identity by default), so the
-statistics travel with the weights.
+normalises them itself with its :class:`~sb3_latent.models.normalization.ObsNormalizer` (identity
+by default), so the statistics travel with the weights.
 """
 
 from __future__ import annotations
@@ -29,8 +29,13 @@ from torch import nn
 from torch.nn import functional as F
 from tqdm import tqdm  # tqdm.auto wants ipywidgets in notebooks
 
+from sb3_latent.models.normalization import ObsNormalizer
+
 _FORMAT = "sb3_latent.ConditionalVAE"
-_FORMAT_VERSION = 1
+#: 1: statistics under ``obs_mean`` / ``obs_std``; 2: under ``obs_normalizer.mean`` / ``.std``.
+_FORMAT_VERSION = 2
+#: state-dict keys of format 1 -> their format-2 names
+_V1_KEYS = {"obs_mean": "obs_normalizer.mean", "obs_std": "obs_normalizer.std"}
 
 
 class ActionData(Protocol):
@@ -70,9 +75,6 @@ class ConditionalVAE(nn.Module):
     LOG_STD_MIN = -4.0
     LOG_STD_MAX = 15.0
 
-    obs_mean: th.Tensor
-    obs_std: th.Tensor
-
     def __init__(
         self,
         obs_dim: int,
@@ -100,8 +102,7 @@ class ConditionalVAE(nn.Module):
             nn.Linear(self.hidden_sizes[-1], self.action_dim),
         )
 
-        self.register_buffer("obs_mean", th.zeros(self.obs_dim))
-        self.register_buffer("obs_std", th.ones(self.obs_dim))
+        self.obs_normalizer = ObsNormalizer.identity(self.obs_dim)
         if obs_mean is not None or obs_std is not None:
             self.set_observation_stats(
                 obs_mean if obs_mean is not None else np.zeros(self.obs_dim),
@@ -119,15 +120,30 @@ class ConditionalVAE(nn.Module):
             "max_action": self.max_action,
         }
 
+    @property
+    def obs_mean(self) -> th.Tensor:
+        """Observation mean (obs_dim,) the inputs are normalised with."""
+        return self.obs_normalizer.mean
+
+    @property
+    def obs_std(self) -> th.Tensor:
+        """Observation std (obs_dim,) the inputs are normalised with."""
+        return self.obs_normalizer.std
+
     def set_observation_stats(self, mean: np.ndarray | th.Tensor, std: np.ndarray | th.Tensor) -> None:
-        """Set the normalisation statistics applied to raw observations."""
-        mean_t = th.as_tensor(np.asarray(mean, dtype=np.float32)).reshape(self.obs_dim)
-        std_t = th.as_tensor(np.asarray(std, dtype=np.float32)).reshape(self.obs_dim)
-        self.obs_mean.copy_(mean_t)
-        self.obs_std.copy_(std_t)
+        """Set the normalisation statistics (obs_dim,) applied to raw observations."""
+        self.obs_normalizer.set_stats(mean, std)
 
     def normalize(self, obs: th.Tensor) -> th.Tensor:
-        return (obs - self.obs_mean) / self.obs_std
+        """Raw observations (B, obs_dim) -> z-scored (B, obs_dim)."""
+        return self.obs_normalizer(obs)
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any) -> None:
+        # Format-1 files (and state dicts) keep the statistics under their old names.
+        for old, new in _V1_KEYS.items():
+            if prefix + old in state_dict:
+                state_dict[prefix + new] = state_dict.pop(prefix + old)
+        super()._load_from_state_dict(state_dict, prefix, *args)
 
     def encode(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         """Posterior parameters: (mean, std), each (B, latent_dim), for obs (B, obs_dim), actions (B, act_dim)."""
@@ -186,7 +202,7 @@ class ConditionalVAE(nn.Module):
 
     @classmethod
     def load(cls, path: str | os.PathLike, device: th.device | str = "cpu") -> ConditionalVAE:
-        """Load a model written by :meth:`save` (frozen, on ``device``)."""
+        """Load a model written by :meth:`save`, of this format or an older one (frozen, on ``device``)."""
         path = os.fspath(path)
         device = get_device(device)
         with safe_open(path, framework="pt", device="cpu") as f:
@@ -194,6 +210,12 @@ class ConditionalVAE(nn.Module):
             if metadata.get("format") != _FORMAT:
                 raise ValueError(
                     f"{path} is not a ConditionalVAE file (metadata format={metadata.get('format')!r})"
+                )
+            version = int(metadata.get("format_version", 1))
+            if version > _FORMAT_VERSION:
+                raise ValueError(
+                    f"{path} has ConditionalVAE format {version}, this sb3-latent reads up to "
+                    f"{_FORMAT_VERSION}: upgrade sb3-latent."
                 )
             state = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 (safe_open is no dict)
         model = cls(**json.loads(metadata["config"]))
