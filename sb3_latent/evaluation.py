@@ -12,7 +12,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 #: maps raw env returns to normalized scores, e.g. ``OfflineData.normalized_score``
 ScoreFn = Callable[[np.ndarray], np.ndarray]
@@ -53,29 +53,70 @@ def monitored(env: gym.Env | VecEnv) -> gym.Env | VecEnv:
     return Monitor(env)
 
 
+def vec_env(env: gym.Env, seed: int | None = None) -> VecEnv:
+    """``env`` (monitored) as a one-env ``DummyVecEnv``, seeded so its first reset uses ``seed``."""
+    vec = DummyVecEnv([lambda: monitored(env)])  # type: ignore[list-item, return-value]
+    if seed is not None:
+        vec.seed(seed)
+    return vec
+
+
+def _result(returns: Any, lengths: Any, score_fn: ScoreFn | None) -> EvalResult:
+    returns_arr = np.asarray(returns, dtype=np.float64)
+    scores = None if score_fn is None else np.asarray(score_fn(returns_arr))
+    return EvalResult(returns_arr, np.asarray(lengths), scores)
+
+
 def evaluate(
     model: Any,
     env: gym.Env | VecEnv,
     n_eval_episodes: int = 10,
     deterministic: bool = True,
     score_fn: ScoreFn | None = None,
+    seed: int | None = None,
 ) -> EvalResult:
-    """Evaluate ``model`` (anything with SB3's ``predict``) for ``n_eval_episodes`` episodes."""
+    """Evaluate ``model`` (anything with SB3's ``predict``) for ``n_eval_episodes`` episodes.
+
+    :param seed: Seeds the first reset of a single ``env`` (a VecEnv keeps its own seeding).
+    """
+    if seed is not None and not isinstance(env, VecEnv):
+        env = vec_env(env, seed)
     returns, lengths = evaluate_policy(
         model, monitored(env), n_eval_episodes=n_eval_episodes, deterministic=deterministic, return_episode_rewards=True
     )
-    returns_arr = np.asarray(returns, dtype=np.float64)
-    scores = score_fn(returns_arr) if score_fn is not None else None
-    return EvalResult(returns_arr, np.asarray(lengths), None if scores is None else np.asarray(scores))
+    return _result(returns, lengths, score_fn)
+
+
+def rollouts(
+    model: Any, env: gym.Env, n_episodes: int, deterministic: bool = True, score_fn: ScoreFn | None = None, seed: int = 0
+) -> EvalResult:
+    """Exactly ``n_episodes`` episodes in one unvectorised env, first reset seeded with ``seed``.
+
+    Unlike :func:`evaluate` nothing is reset after the last episode, so a ``RecordVideo`` wrapper
+    records exactly these episodes (``sb3-latent enjoy``).
+    """
+    returns, lengths = [], []
+    for episode in range(n_episodes):
+        obs, _ = env.reset(seed=seed if episode == 0 else None)
+        total, steps, done = 0.0, 0, False
+        while not done:
+            action, _ = model.predict(obs, deterministic=deterministic)
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total, steps, done = total + float(reward), steps + 1, terminated or truncated
+        returns.append(total)
+        lengths.append(steps)
+    return _result(returns, lengths, score_fn)
 
 
 class OfflineEvalCallback(EvalCallback):
     """SB3's :class:`EvalCallback` that also logs the normalized score.
 
-    Same files as ``EvalCallback`` (``evaluations.npz`` with ``timesteps``, ``results``,
-    ``ep_lengths``; plus ``normalized_scores`` when the data has reference scores; ``best_model.zip``),
-    same children (``callback_on_new_best``, ``callback_after_eval``), so
-    ``StopTrainingOnRewardThreshold`` and friends work unchanged. Timesteps are gradient steps.
+    The evaluation is SB3's own ``EvalCallback._on_step``, so everything it logs and saves stays
+    (``eval/mean_reward``, ``eval/success_rate``, ``evaluations.npz`` with ``successes``,
+    ``best_model.zip``, ``callback_on_new_best``, ``callback_after_eval``). Added: the
+    normalized score of each evaluation (``eval/normalized_score``, ``eval/best_normalized_score``
+    and ``normalized_scores`` in ``evaluations.npz``) when ``score_fn`` is given, and
+    :meth:`restore` to continue the curve of a resumed run. Timesteps are gradient steps.
     """
 
     def __init__(self, eval_env: gym.Env | VecEnv, score_fn: ScoreFn | None = None, **kwargs: Any):
@@ -84,50 +125,86 @@ class OfflineEvalCallback(EvalCallback):
         self.evaluations_normalized: list[list[float]] = []
         self.last_normalized_score: float | None = None
         self.best_normalized_score = -np.inf
+        self._episode_returns: list[float] = []
+        self.last_eval_timestep: int | None = None
+
+    def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        # Called by evaluate_policy for each counted step, before it stores a finished episode's
+        # return: the same return it stores, so the score is recorded before SB3 dumps the logger.
+        super()._log_success_callback(locals_, globals_)
+        if not locals_["done"]:
+            return
+        info = locals_["info"]
+        ret = info["episode"]["r"] if "episode" in info else locals_["current_rewards"][locals_["i"]]
+        self._episode_returns.append(float(ret))
+        if len(self._episode_returns) == self.n_eval_episodes:
+            returns = np.asarray(self._episode_returns, dtype=np.float64)
+            self.logger.record("eval/std_reward", float(np.std(returns)))
+            if self.score_fn is not None:
+                scores = np.asarray(self.score_fn(returns), dtype=np.float64)
+                self.last_normalized_score = float(np.mean(scores))
+                self.best_normalized_score = max(self.best_normalized_score, self.last_normalized_score)
+                self.evaluations_normalized.append(scores.tolist())
+                self.logger.record("eval/normalized_score", self.last_normalized_score)
+                self.logger.record("eval/best_normalized_score", self.best_normalized_score)
+                if self.verbose >= 1:
+                    print(f"Normalized score: {self.last_normalized_score:.1f} +/- {np.std(scores):.1f}")
 
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
-            return True
-        result = evaluate(self.model, self.eval_env, self.n_eval_episodes, self.deterministic, self.score_fn)
-        self.last_mean_reward = result.mean_return
-        self.evaluations_timesteps.append(self.num_timesteps)
-        self.evaluations_results.append(result.returns.tolist())
-        self.evaluations_length.append(result.lengths.tolist())
-        extra: dict[str, Any] = {}
-        if result.normalized_scores is not None:
-            self.last_normalized_score = result.mean_normalized_score
-            self.best_normalized_score = max(self.best_normalized_score, self.last_normalized_score)  # type: ignore[type-var]
-            self.evaluations_normalized.append(result.normalized_scores.tolist())
-            extra["normalized_scores"] = self.evaluations_normalized
-        if self.log_path is not None:
-            np.savez(
-                self.log_path,
-                timesteps=self.evaluations_timesteps,
-                results=self.evaluations_results,
-                ep_lengths=self.evaluations_length,
-                **extra,
-            )
-        if self.verbose >= 1:
-            print(f"Eval num_timesteps={self.num_timesteps}: {result}")
-        self.logger.record("eval/mean_reward", result.mean_return)
-        self.logger.record("eval/std_reward", float(np.std(result.returns)))
-        self.logger.record("eval/mean_ep_length", float(np.mean(result.lengths)))
-        if self.last_normalized_score is not None:
-            self.logger.record("eval/normalized_score", self.last_normalized_score)
-            self.logger.record("eval/best_normalized_score", self.best_normalized_score)
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(self.num_timesteps)
-
-        continue_training = True
-        if result.mean_return > self.best_mean_reward:
-            if self.best_model_save_path is not None:
-                self.model.save(os.path.join(self.best_model_save_path, "best_model"))
-            self.best_mean_reward = result.mean_return
-            if self.callback_on_new_best is not None:
-                continue_training = self.callback_on_new_best.on_step()
-        if self.callback is not None:
-            continue_training = continue_training and self._on_event()
+            return super()._on_step()
+        self._episode_returns = []
+        continue_training = super()._on_step()
+        self.last_eval_timestep = self.num_timesteps
+        if self.log_path is not None and self.evaluations_normalized:
+            self._save()
         return continue_training
+
+    def evaluate_now(self) -> bool:
+        """Evaluate at the current step unless the last evaluation was there (a run's final evaluation)."""
+        if self.last_eval_timestep == self.model.num_timesteps:
+            return True
+        freq, self.eval_freq = self.eval_freq, 1
+        try:
+            self.num_timesteps = self.model.num_timesteps
+            return self._on_step()
+        finally:
+            self.eval_freq = freq
+
+    def _save(self) -> None:
+        extra: dict[str, Any] = {}
+        if self.evaluations_successes:
+            extra["successes"] = self.evaluations_successes
+        if self.evaluations_normalized:
+            extra["normalized_scores"] = self.evaluations_normalized
+        np.savez(
+            self.log_path,
+            timesteps=self.evaluations_timesteps,
+            results=self.evaluations_results,
+            ep_lengths=self.evaluations_length,
+            **extra,
+        )
+
+    def restore(self, until_step: int) -> None:
+        """Reload ``evaluations.npz`` rows up to ``until_step`` (a resumed run's checkpoint), best scores included."""
+        if self.log_path is None or not os.path.isfile(f"{self.log_path}.npz"):
+            return
+        with np.load(f"{self.log_path}.npz") as saved:
+            keep = np.asarray(saved["timesteps"]) <= until_step
+            self.evaluations_timesteps = np.asarray(saved["timesteps"])[keep].tolist()
+            self.evaluations_results = np.asarray(saved["results"])[keep].tolist()
+            self.evaluations_length = np.asarray(saved["ep_lengths"])[keep].tolist()
+            if "successes" in saved:
+                self.evaluations_successes = np.asarray(saved["successes"])[keep].tolist()
+            if "normalized_scores" in saved:
+                self.evaluations_normalized = np.asarray(saved["normalized_scores"])[keep].tolist()
+        if self.evaluations_results:
+            self.best_mean_reward = float(max(np.mean(r) for r in self.evaluations_results))
+        if self.evaluations_timesteps:
+            self.last_eval_timestep = int(self.evaluations_timesteps[-1])
+        if self.evaluations_normalized:
+            self.best_normalized_score = float(max(np.mean(r) for r in self.evaluations_normalized))
+            self.last_normalized_score = float(np.mean(self.evaluations_normalized[-1]))
 
 
 def find_callbacks(callback: BaseCallback | None, kind: type) -> list:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -78,6 +79,7 @@ def train_offline(
     deterministic_eval: bool = True,
     reset_num_timesteps: bool = True,
     tb_log_name: str = "run",
+    final_evaluation: bool = False,
 ) -> OffPolicyAlgorithm:
     """Train ``model`` for ``n_gradient_steps`` gradient steps on ``data`` without stepping any env.
 
@@ -92,9 +94,13 @@ def train_offline(
         callback frequency it finds (eval, checkpoint, logging) so each fires on the exact step.
     :param eval_log_path: folder for ``evaluations.npz`` (as EvalCallback's ``log_path``).
     :param checkpoint_dir: if given, a checkpoint every ``checkpoint_freq`` steps (default
-        ``eval_freq``) and one more on Ctrl-C; resume with :func:`resume_offline`.
+        ``eval_freq``, or 10,000 when that is 0) and one more on Ctrl-C; resume with
+        :func:`resume_offline`.
     :param reset_num_timesteps: False continues the step count (resuming); then
-        ``n_gradient_steps`` is the number of further steps.
+        ``n_gradient_steps`` is the number of further steps, and the evaluations already in
+        ``eval_log_path`` up to the checkpoint's step are kept (the curve goes on).
+    :param final_evaluation: evaluate once more at the last step unless an evaluation fell there
+        (``eval_freq=0`` with this: only the final evaluation).
     :return: the trained model. ``model.offline_stats`` holds the measured gradient steps/s.
     """
     if isinstance(data, OfflineData):
@@ -130,9 +136,13 @@ def train_offline(
             deterministic=deterministic_eval,
             verbose=model.verbose,
         )
+        if not reset_num_timesteps:
+            eval_callback.restore(model.num_timesteps)
         own.append(eval_callback)
     if checkpoint_dir is not None:
-        own.append(CheckpointCallback(checkpoint_freq or eval_freq, str(checkpoint_dir), CHECKPOINT_PREFIX))
+        own.append(
+            CheckpointCallback(checkpoint_freq or eval_freq or 10_000, str(checkpoint_dir), CHECKPOINT_PREFIX)
+        )
     chained = CallbackList(callbacks + own)
 
     total_timesteps, chained_cb = model._setup_learn(
@@ -161,11 +171,13 @@ def train_offline(
             if log_interval > 0 and model.num_timesteps % log_interval == 0:
                 _record_time(model, model.num_timesteps - start_step, train_s, time.perf_counter() - t0)
                 model.logger.dump(step=model.num_timesteps)
+        if final_evaluation and eval_callback is not None:
+            eval_callback.evaluate_now()
     except KeyboardInterrupt:
         if checkpoint_dir is not None:
             path = Path(checkpoint_dir) / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps"
             model.save(path)
-            print(f"\nInterrupted at gradient step {model.num_timesteps}; checkpoint saved to {path}.zip")
+            print(f"\nInterrupted at gradient step {model.num_timesteps}; checkpoint saved to {path}.zip", file=sys.stderr)
         raise
     finally:
         steps = model.num_timesteps - start_step

@@ -285,6 +285,17 @@ def test_agent_with_dict_observations(tmp_path):
     action, _ = agent.predict(raw_obs)
     np.testing.assert_allclose(action, env.decode(latent), atol=1e-6)
     raw_env.step(action)
+    # a batch of Dict observations (one leading dimension on every entry) acts row by row
+    raw_env.observation_space.seed(0)
+    rows = [raw_env.observation_space.sample() for _ in range(3)]
+    batch = {k: np.stack([r[k] for r in rows]) for k in ("achieved_goal", "desired_goal")}
+    batch["observation"] = {k: np.stack([r["observation"][k] for r in rows]) for k in rows[0]["observation"]}
+    actions, _ = agent.predict(batch)
+    assert actions.shape == (3, 2)
+    np.testing.assert_allclose(actions, np.stack([agent.predict(r)[0] for r in rows]), atol=1e-6)
+    flat, single = agent._flatten(batch)
+    assert not single
+    np.testing.assert_array_equal(flat, np.stack([spaces.flatten(raw_env.observation_space, r) for r in rows]).astype(np.float32))
 
 
 def test_with_observation_normalisation(data, cvae_path, test_obs, tmp_path):

@@ -20,8 +20,9 @@ from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 import sb3_latent.data as sd
-from sb3_latent.zoo import runner
-from sb3_latent.zoo.algos import ALGOS, PLAS_KEYS, cvae_cache_key, get_algo
+from sb3_latent.plas.cache import cvae_cache_key
+from sb3_latent.zoo import plotting, rollout, runs, training
+from sb3_latent.zoo.algos import ALGOS, PLAS_KEYS, get_algo
 from sb3_latent.zoo.config import (
     ConfigError,
     config_dirs,
@@ -60,7 +61,7 @@ TINY["diffusion_ql"] = TINY["diffusion_bc"] = TINY["dqs"]
 
 def _train(log_folder, algo, dataset, n=20, eval_freq=10, **kwargs):
     hyperparams = {**TINY[algo], **kwargs.pop("hyperparams", {})}
-    return runner.train(
+    return training.train(
         algo=algo,
         dataset=dataset,
         log_folder=str(log_folder),
@@ -419,7 +420,7 @@ def test_train_writes_an_rl_zoo_run_folder(pendulum_id, tmp_path):
         "default:\n  n_timesteps: !!float 1e6\n  learning_rate: !!float 3e-3\n  batch_size: 16\n"
         '  policy_kwargs: "dict(net_arch=[16])"\n'
     )
-    summary = runner.train(
+    summary = training.train(
         algo="bc",
         dataset=pendulum_id,
         conf_file=str(conf),
@@ -482,7 +483,7 @@ def test_train_writes_an_rl_zoo_run_folder(pendulum_id, tmp_path):
     data = sd.load(pendulum_id)
     assert np.allclose(model.policy.actor.features_extractor.normalize.mean.numpy(), data.obs_mean)
 
-    second = runner.train(
+    second = training.train(
         algo="bc",
         dataset=pendulum_id,
         conf_file=str(conf),
@@ -500,7 +501,7 @@ def test_train_writes_an_rl_zoo_run_folder(pendulum_id, tmp_path):
 def test_stock_sb3_algorithm_by_name_and_enjoy(pendulum_id, tmp_path, capsys):
     summary = _train(tmp_path, "sac", pendulum_id)
     assert summary["algo"] == "sac" and summary["n_timesteps"] == 20
-    result = runner.enjoy(
+    result = rollout.enjoy(
         "sac", pendulum_id, log_folder=str(tmp_path), n_episodes=2, deterministic=True, device="cpu"
     )
     out = capsys.readouterr().out
@@ -532,20 +533,21 @@ def test_plas_runs_both_stages_and_reuses_the_cvae(hopper_id, tmp_path):
     agent = load_plas_agent(run / "agent")
     action, _ = agent.predict(data.observations[0])
     assert data.action_space.contains(action.astype(np.float32))
-    result = runner.enjoy("plas", hopper_id, log_folder=str(tmp_path), exp_id=1, n_episodes=1, device="cpu")
+    result = rollout.enjoy("plas", hopper_id, log_folder=str(tmp_path), exp_id=1, n_episodes=1, device="cpu")
     assert len(result.returns) == 1
 
 
 def test_plas_p_carries_phi(pendulum_id, tmp_path):
     summary = _train(tmp_path, "plas_p", pendulum_id, hyperparams={"phi": 0.3})
-    model = get_algo("plas_p").load(
+    model, env = get_algo("plas_p").load(
         Path(summary["run_dir"]) / "final_model.zip",
-        None,
+        sd.dataset_env(pendulum_id),
         Path(summary["run_dir"]),
         {"phi": 0.3},
         device="cpu",
     )
     assert model.policy.phi == 0.3 and model.action_space.shape == (2 + 1,)  # latent 2 * 1 + residual 1
+    assert env.phi == 0.3 and env.action_space == model.action_space
 
 
 @pytest.mark.parametrize("algo", ["dqs", "diffusion_bc"])
@@ -599,16 +601,16 @@ class Interrupt(BaseCallback):
 
 @pytest.mark.parametrize("algo", ["bc", "td3", "plas", "dqs"])
 def test_resume_after_ctrl_c_continues_the_step_count(algo, pendulum_id, tmp_path, monkeypatch):
-    real = runner._extra_callbacks
-    monkeypatch.setattr(runner, "_extra_callbacks", lambda spec: [Interrupt(25)])
+    real = training._extra_callbacks
+    monkeypatch.setattr(training, "_extra_callbacks", lambda spec: [Interrupt(25)])
     with pytest.raises(KeyboardInterrupt):
         _train(tmp_path, algo, pendulum_id, n=40)
     run = tmp_path / algo / "test-pendulum-random-v0_1"
     assert (run / "checkpoints" / "rl_model_25_steps.zip").is_file()  # saved on Ctrl-C
     assert not (run / "summary.json").exists()
 
-    monkeypatch.setattr(runner, "_extra_callbacks", real)
-    summary = runner.train(
+    monkeypatch.setattr(training, "_extra_callbacks", real)
+    summary = training.train(
         algo=algo,
         dataset=pendulum_id,
         log_folder=str(tmp_path),
@@ -628,15 +630,15 @@ def test_resume_after_ctrl_c_continues_the_step_count(algo, pendulum_id, tmp_pat
     assert not (tmp_path / algo / "test-pendulum-random-v0_2").exists()
 
     # a finished run is not trained again
-    again = runner.train(algo=algo, dataset=pendulum_id, log_folder=str(tmp_path), resume=True, verbose=0)
+    again = training.train(algo=algo, dataset=pendulum_id, log_folder=str(tmp_path), resume=True, verbose=0)
     assert again == summary
 
 
 def test_resume_errors(pendulum_id, tmp_path):
     with pytest.raises(ConfigError, match=r"No run of bc on test/pendulum/random-v0 in .*bc/"):
-        runner.train(algo="bc", dataset=pendulum_id, log_folder=str(tmp_path), resume=True)
+        training.train(algo="bc", dataset=pendulum_id, log_folder=str(tmp_path), resume=True)
     with pytest.raises(KeyboardInterrupt), pytest.MonkeyPatch.context() as mp:
-        mp.setattr(runner, "_extra_callbacks", lambda spec: [Interrupt(5)])
+        mp.setattr(training, "_extra_callbacks", lambda spec: [Interrupt(5)])
         _train(tmp_path, "bc", pendulum_id)
     with pytest.raises(
         ConfigError, match=r"--hyperparams / -conf cannot change batch_size \(start a new run"
@@ -649,7 +651,7 @@ def test_resume_errors(pendulum_id, tmp_path):
 def test_a_failed_build_leaves_no_run_folder(pendulum_id, tmp_path):
     with pytest.raises(TypeError):
         _train(tmp_path, "bc", pendulum_id, hyperparams={"policy_kwargs": "dict(no_such_argument=1)"})
-    assert runner.run_ids(tmp_path, "bc", pendulum_id) == []
+    assert runs.run_ids(tmp_path, "bc", pendulum_id) == []
 
 
 # ----------------------------------------------------------------------------------------------
@@ -659,17 +661,17 @@ def test_plot_writes_a_png_of_learning_curves(pendulum_id, tmp_path):
     for seed in (0, 1):
         _train(tmp_path, "bc", pendulum_id, seed=seed)
     _train(tmp_path, "td3", pendulum_id)
-    out = runner.plot_runs([tmp_path], tmp_path / "curves.png")
+    out = plotting.plot_runs([tmp_path], tmp_path / "curves.png")
     assert out.stat().st_size > 1000 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    single = runner.plot_runs([tmp_path / "td3" / "test-pendulum-random-v0_1"])
+    single = plotting.plot_runs([tmp_path / "td3" / "test-pendulum-random-v0_1"])
     assert (
         single == tmp_path / "td3" / "test-pendulum-random-v0_1" / "learning_curves.png" and single.is_file()
     )
     (tmp_path / "empty").mkdir()
     with pytest.raises(ConfigError, match="No run folder with an evaluations.npz"):
-        runner.plot_runs([tmp_path / "empty"])
+        plotting.plot_runs([tmp_path / "empty"])
     with pytest.raises(ConfigError, match="does not exist"):
-        runner.plot_runs([tmp_path / "missing"])
+        plotting.plot_runs([tmp_path / "missing"])
 
 
 def test_registry_is_complete():

@@ -1,13 +1,18 @@
 from sb3_latent.plas.agent import PLASAgent, load_plas_agent, save_plas_agent
+from sb3_latent.plas.pipeline import VARIANTS, PLASSetup, load_plas, make_plas
 from sb3_latent.plas.plas import PLAS
 from sb3_latent.plas.policies import LatentTD3Policy
 from sb3_latent.plas.wrapper import LatentActionWrapper
 
 __all__ = [
     "PLAS",
+    "VARIANTS",
     "LatentActionWrapper",
     "LatentTD3Policy",
     "PLASAgent",
+    "PLASSetup",
+    "load_plas",
     "load_plas_agent",
+    "make_plas",
     "save_plas_agent",
 ]

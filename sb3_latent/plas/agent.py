@@ -18,6 +18,7 @@ from minari.serialization import deserialize_space, serialize_space
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_zip_file
 
+from sb3_latent.data.spaces import flatten_observations, unscale_action
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.plas.decoding import LatentActionDecoder
 
@@ -105,24 +106,20 @@ class PLASAgent:
         self.decoder = decoder
         self.action_space = action_space
         self.observation_space = observation_space
-        self._low = action_space.low.astype(np.float64)
-        self._high = action_space.high.astype(np.float64)
+        # None means flat observations: the CVAE's own input space
+        self._flat_space = (
+            observation_space
+            if observation_space is not None
+            else spaces.Box(-np.inf, np.inf, (decoder.cvae.obs_dim,), np.float32)
+        )
 
     @property
     def device(self) -> th.device:
         return self.model.device
 
     def _flatten(self, observation: Any) -> tuple[np.ndarray, bool]:
-        space = self.observation_space
-        if space is None:
-            obs = np.asarray(observation, dtype=np.float32)
-            return obs.reshape(-1, self.decoder.cvae.obs_dim), obs.ndim == 1
-        if space.contains(observation) or not isinstance(observation, dict):
-            return spaces.flatten(space, observation).astype(np.float32).reshape(1, -1), True
-        # A batch of Dict observations: one leading dimension on every entry
-        n = len(next(iter(observation.values())))
-        rows = [spaces.flatten(space, {k: v[i] for k, v in observation.items()}) for i in range(n)]
-        return np.stack(rows).astype(np.float32), False
+        """Observation(s) -> ((n, obs_dim) float32, whether it was a single one)."""
+        return flatten_observations(self._flat_space, observation)
 
     def predict(
         self,
@@ -139,9 +136,7 @@ class PLASAgent:
                 th.as_tensor(obs, device=self.device),
                 th.as_tensor(latents, dtype=th.float32, device=self.device),
             )
-        scaled = scaled.cpu().numpy().astype(np.float64)
-        actions = np.clip(self._low + 0.5 * (scaled + 1.0) * (self._high - self._low), self._low, self._high)
-        actions = actions.astype(self.action_space.dtype)
+        actions = unscale_action(self.action_space, scaled.cpu().numpy())
         return (actions[0] if single else actions), None
 
 
@@ -155,6 +150,27 @@ def _algorithm_class(name: str) -> type[OffPolicyAlgorithm]:
     return cls
 
 
+def load_latent_model(
+    algorithm: type[OffPolicyAlgorithm],
+    model_path: str | os.PathLike,
+    cvae_path: str | os.PathLike,
+    env: Any = None,
+    device: th.device | str = "auto",
+) -> OffPolicyAlgorithm:
+    """Load a model acting in a CVAE's latent space, its policy pointed at ``cvae_path``.
+
+    A :class:`LatentTD3Policy` records the CVAE file it was built with by absolute path; a copied
+    or moved run folder has its own copy, so the saved ``policy_kwargs["cvae"]`` is rewritten.
+    """
+    saved, _, _ = load_from_zip_file(model_path, device="cpu", print_system_info=False)
+    policy_kwargs = dict((saved or {}).get("policy_kwargs") or {})
+    custom_objects = {}
+    if "cvae" in policy_kwargs:
+        policy_kwargs["cvae"] = os.path.abspath(os.fspath(cvae_path))
+        custom_objects["policy_kwargs"] = policy_kwargs
+    return algorithm.load(model_path, env=env, device=device, custom_objects=custom_objects)
+
+
 def load_plas_agent(path: str | os.PathLike, device: th.device | str = "cpu") -> PLASAgent:
     """Load a folder written by :func:`save_plas_agent`."""
     path = os.fspath(path)
@@ -165,15 +181,7 @@ def load_plas_agent(path: str | os.PathLike, device: th.device | str = "cpu") ->
     cvae_path = os.path.join(path, CVAE_FILE)
     model_path = os.path.join(path, MODEL_FILE)
     cvae = ConditionalVAE.load(cvae_path, device=device)
-    algorithm = _algorithm_class(meta["algorithm"])
-
-    # The policy kwargs name the CVAE file the model was trained with; point them at the bundled copy.
-    data, _, _ = load_from_zip_file(model_path, device=device, print_system_info=False)
-    assert data is not None
-    policy_kwargs = dict(data.get("policy_kwargs") or {})
-    if "cvae" in policy_kwargs:
-        policy_kwargs["cvae"] = cvae_path
-    model = algorithm.load(model_path, device=device, custom_objects={"policy_kwargs": policy_kwargs})
+    model = load_latent_model(_algorithm_class(meta["algorithm"]), model_path, cvae_path, device=device)
     model.policy.set_training_mode(False)
 
     decoder = LatentActionDecoder(cvae, meta["max_latent_action"], meta["phi"])

@@ -12,6 +12,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.utils import get_device
 
+from sb3_latent.data.spaces import needs_flattening, unscale_action
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.plas.buffers import LatentReplayBuffer
 from sb3_latent.plas.decoding import LatentActionDecoder
@@ -112,7 +113,7 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"the CVAE decodes {model.action_dim}-d actions but the env's action space is {inner_action_space}"
             )
         inner_obs_space = env.observation_space
-        self._flatten_obs = not (isinstance(inner_obs_space, spaces.Box) and len(inner_obs_space.shape) == 1)
+        self._flatten_obs = needs_flattening(inner_obs_space)
         if self._flatten_obs:
             self.observation_space = spaces.flatten_space(inner_obs_space)
         obs_dim = int(np.prod(self.observation_space.shape))
@@ -128,8 +129,6 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.phi = float(phi)
         self.decoder = LatentActionDecoder(model, self.max_latent_action, self.phi)
         self.action_space = latent_box(model.latent_dim, self.max_latent_action, self.phi, model.action_dim)
-        self._env_low = inner_action_space.low.astype(np.float64)
-        self._env_high = inner_action_space.high.astype(np.float64)
         self._obs: th.Tensor | None = None
 
     def _observe(self, obs: Any) -> Any:
@@ -155,9 +154,7 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
         with th.inference_mode():
             scaled = self.decoder(self._obs, th.as_tensor(z, device=self.device).reshape(1, -1))
-        scaled = scaled[0].cpu().numpy().astype(np.float64)
-        action = self._env_low + 0.5 * (scaled + 1.0) * (self._env_high - self._env_low)
-        return np.clip(action, self._env_low, self._env_high).astype(self.env.action_space.dtype)
+        return unscale_action(self.env.action_space, scaled[0].cpu().numpy())  # type: ignore[arg-type]
 
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(self.decode(action))
@@ -201,4 +198,10 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """Save ``model`` with this wrapper's CVAE and spaces as one deployable artifact (see ``save_plas_agent``)."""
         from sb3_latent.plas.agent import save_plas_agent
 
-        save_plas_agent(path_dir, model, self.cvae, self.env.action_space, self.env.observation_space)
+        # The agent takes the raw env's observations: look past a FlattenObservation
+        # (data.make_env() flattens Dict observations) to the space it flattens.
+        inner = self.env
+        while isinstance(inner, gym.Wrapper) and not isinstance(inner, gym.wrappers.FlattenObservation):
+            inner = inner.env
+        raw_space = inner.env.observation_space if isinstance(inner, gym.wrappers.FlattenObservation) else self.env.observation_space
+        save_plas_agent(path_dir, model, self.cvae, self.env.action_space, raw_space)

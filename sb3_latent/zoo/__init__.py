@@ -1,4 +1,9 @@
-"""rl-zoo style training: per-dataset YAML hyperparameters, run folders, ``train`` / ``enjoy`` / ``plot``."""
+"""rl-zoo style training: per-dataset YAML hyperparameters, run folders, ``train`` / ``enjoy`` / ``plot``.
+
+- :mod:`~sb3_latent.zoo.config`: YAML files and values; :mod:`~sb3_latent.zoo.algos`: the ``--algo`` registry;
+- :mod:`~sb3_latent.zoo.runs`: run folders (names, files, loading one back);
+- :mod:`~sb3_latent.zoo.training`, :mod:`~sb3_latent.zoo.rollout`, :mod:`~sb3_latent.zoo.plotting`: the commands' functions.
+"""
 
 from __future__ import annotations
 
@@ -6,17 +11,22 @@ from typing import Any
 
 from sb3_latent.zoo.config import ConfigError
 
-__all__ = ["ConfigError", "TrainArgs", "enjoy", "get_algo", "plot_runs", "train"]
+__all__ = ["ConfigError", "TrainArgs", "enjoy", "get_algo", "load_run", "plot_runs", "train"]
+
+#: public name -> module holding it; loaded on first use, so `sb3-latent --help` stays quick (no torch)
+_LAZY = {
+    "TrainArgs": "training",
+    "train": "training",
+    "enjoy": "rollout",
+    "plot_runs": "plotting",
+    "load_run": "runs",
+    "get_algo": "algos",
+}
 
 
 def __getattr__(name: str) -> Any:
-    # The runner imports torch and SB3: loaded on first use, so `sb3-latent --help` stays quick.
-    if name in ("TrainArgs", "enjoy", "plot_runs", "train"):
-        from sb3_latent.zoo import runner
+    if name in _LAZY:
+        import importlib
 
-        return getattr(runner, name)
-    if name == "get_algo":
-        from sb3_latent.zoo.algos import get_algo
-
-        return get_algo
+        return getattr(importlib.import_module(f"sb3_latent.zoo.{_LAZY[name]}"), name)
     raise AttributeError(f"module 'sb3_latent.zoo' has no attribute {name!r}")

@@ -19,24 +19,18 @@ Four kinds:
 
 from __future__ import annotations
 
-import contextlib
-import hashlib
 import importlib
 import inspect
-import json
-import os
-import shutil
-import time
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
-import numpy as np
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_latent.data import OfflineData
+from sb3_latent.plas.agent import CVAE_FILE
+from sb3_latent.plas.pipeline import VARIANTS as PLAS_VARIANTS
 from sb3_latent.zoo.config import ConfigError
 
 #: keys an rl-zoo config may hold that make no sense offline, with the reason given to the user
@@ -97,8 +91,6 @@ PLAS_KEYS: dict[str, Any] = {
     "cvae_seed": 0,
     "max_latent_action": 2.0,
 }
-PLAS_VARIANTS = ("reference", "stock", "latent_critic")
-CVAE_FILE = "cvae.safetensors"
 
 
 @dataclass
@@ -238,8 +230,10 @@ class Algo:
 
     def load(
         self, path: str | Path, env: gym.Env, run_dir: Path, hyperparams: dict[str, Any], device: str = "auto"
-    ) -> Any:
-        return self.model_class(hyperparams).load(path, env=env, device=device)
+    ) -> tuple[OffPolicyAlgorithm, gym.Env]:
+        """A saved model (zip) of this algorithm and the env it acts in, built from the dataset's ``env``."""
+        env = self.wrap_env(env, run_dir, hyperparams)
+        return self.model_class(hyperparams).load(path, env=env, device=device), env
 
     def resume_data(
         self, model: OffPolicyAlgorithm, data: OfflineData, env: gym.Env, hyperparams: dict[str, Any]
@@ -299,7 +293,7 @@ class OfflineAlgo(Algo):
 
 
 class PLASAlgo(Algo):
-    """PLAS: CVAE (cached by dataset + CVAE settings), then TD3 in its latent space."""
+    """PLAS: the zoo's keys mapped to :func:`sb3_latent.plas.make_plas` (the CVAE cached per dataset and settings)."""
 
     default_policy = "LatentTD3Policy"
 
@@ -307,13 +301,9 @@ class PLASAlgo(Algo):
         self.name, self.perturbation, self.summary = name, perturbation, summary
 
     def model_class(self, hyperparams: dict[str, Any]) -> type[OffPolicyAlgorithm]:
-        if hyperparams.get("variant", PLAS_KEYS["variant"]) == "reference":
-            from sb3_latent.plas import PLAS
+        from sb3_latent.plas.pipeline import plas_class
 
-            return PLAS
-        from stable_baselines3 import TD3
-
-        return TD3
+        return plas_class(hyperparams.get("variant", PLAS_KEYS["variant"]))
 
     def own_keys(self) -> dict[str, Any]:
         keys = {**super().own_keys(), **PLAS_KEYS}
@@ -321,20 +311,20 @@ class PLASAlgo(Algo):
             keys["phi"] = 0.05
         return keys
 
-    def fixed_kwargs(self) -> dict[str, Any]:
-        return {"buffer_size": 1, "learning_starts": 0}
-
     def cvae_settings(self, own: dict[str, Any]) -> dict[str, Any]:
-        return {
-            "n_steps": int(own["cvae_n_timesteps"]),
-            "batch_size": int(own["cvae_batch_size"]),
-            "learning_rate": float(own["cvae_learning_rate"]),
-            "hidden_sizes": [int(h) for h in own["cvae_hidden_sizes"]],
-            "latent_dim": None if own["cvae_latent_dim"] is None else int(own["cvae_latent_dim"]),
-            "kl_weight": float(own["cvae_kl_weight"]),
-            "seed": int(own["cvae_seed"]),
-            "normalize_observations": bool(own["normalize_observations"]),
-        }
+        """``cvae_*`` keys -> :func:`sb3_latent.plas.cache.cvae_settings` (what the CVAE cache is keyed by)."""
+        from sb3_latent.plas.cache import cvae_settings
+
+        return cvae_settings(
+            **{k[len("cvae_") :]: v for k, v in own.items() if k.startswith("cvae_") and k != "cvae_n_timesteps"},
+            n_steps=own["cvae_n_timesteps"],
+            normalize_observations=own["normalize_observations"],
+        )
+
+    def _latent(self, hyperparams: dict[str, Any]) -> dict[str, float]:
+        phi = float(hyperparams.get("phi", 0.05)) if self.perturbation else 0.0
+        return {"max_latent_action": float(hyperparams.get("max_latent_action", PLAS_KEYS["max_latent_action"])),
+                "phi": phi}  # fmt: skip
 
     def build(
         self,
@@ -351,71 +341,48 @@ class PLASAlgo(Algo):
     ) -> Built:
         from stable_baselines3.common.utils import get_device
 
+        from sb3_latent.plas import make_plas
+        from sb3_latent.plas.cache import cached_cvae
+
         if run_dir is None:
             raise ValueError("PLAS needs a run folder to keep its CVAE in")
+
         ctor, own = self.split(hyperparams)
-        settings = self.cvae_settings(own)
-        torch_device = get_device(device)
+        # The CVAE sees the dataset as recorded (its cache key ignores rewards); the critic the scaled rewards
         cvae_path, info = cached_cvae(
-            data, settings, Path(cache_dir or run_dir / "cvae_cache"), torch_device, progress_bar, verbose
-        )
-        local = Path(run_dir) / CVAE_FILE
-        Path(run_dir).mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(cvae_path, local)
-        wrapped = self.wrap_env(env, Path(run_dir), hyperparams)
-        data = self.prepare_data(data, own)
-
-        policy_kwargs = wrapped.policy_kwargs(**dict(ctor.pop("policy_kwargs", None) or {}))
-        if own["variant"] == "latent_critic":
-            policy_kwargs["critic_input"] = "latent"
-        if own["normalize_observations"]:
-            policy_kwargs = data.normalization_policy_kwargs(**policy_kwargs)
-        cls = self.model_class(hyperparams)
-        policy = own["policy"]
-        if policy in ("LatentTD3Policy", "MlpPolicy"):
-            from sb3_latent.plas import LatentTD3Policy
-
-            policy = LatentTD3Policy  # stock TD3 knows no alias for it
-        model = cls(
-            policy,
-            wrapped,
+            data, self.cvae_settings(own), Path(cache_dir or Path(run_dir) / "cvae_cache"), get_device(device),
+            progress_bar, verbose,
+        )  # fmt: skip
+        setup = make_plas(
+            self.prepare_data(data, own),
+            variant=own["variant"],
+            cvae=cvae_path,
+            normalize_observations=own["normalize_observations"],
+            env=env,
+            cvae_dir=run_dir,
             seed=seed,
             device=device,
             verbose=verbose,
-            policy_kwargs=policy_kwargs,
-            **self.fixed_kwargs(),
+            policy=own["policy"],
+            **self._latent(hyperparams),
             **ctor,
         )
-        return Built(model, self.train_data(model, data), wrapped, info)
-
-    def train_data(self, model: OffPolicyAlgorithm, data: OfflineData) -> Any:
-        wrapper = _find_wrapper(model)
-        assert wrapper is not None, "a PLAS model acts in a LatentActionWrapper"
-        return wrapper.latent_buffer(data, device=model.device)
+        return Built(setup.model, setup.buffer, setup.env, info)
 
     def wrap_env(
         self, env: gym.Env, run_dir: Path, hyperparams: dict[str, Any], device: str = "cpu"
     ) -> gym.Env:
         from sb3_latent.plas import LatentActionWrapper
 
-        phi = float(hyperparams.get("phi", 0.05)) if self.perturbation else 0.0
-        max_latent = float(hyperparams.get("max_latent_action", PLAS_KEYS["max_latent_action"]))
-        return LatentActionWrapper(
-            env, Path(run_dir) / CVAE_FILE, max_latent_action=max_latent, phi=phi, device=device
-        )
+        return LatentActionWrapper(env, Path(run_dir) / CVAE_FILE, device=device, **self._latent(hyperparams))
 
     def load(
         self, path: str | Path, env: gym.Env, run_dir: Path, hyperparams: dict[str, Any], device: str = "auto"
-    ) -> Any:
-        from stable_baselines3.common.save_util import load_from_zip_file
+    ) -> tuple[OffPolicyAlgorithm, gym.Env]:
+        from sb3_latent.plas import load_plas
 
-        # The saved policy_kwargs name the CVAE file by absolute path: point them at this run folder's copy.
-        saved, _, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
-        policy_kwargs = dict((saved or {}).get("policy_kwargs") or {})
-        policy_kwargs["cvae"] = str(Path(run_dir).resolve() / CVAE_FILE)
-        return self.model_class(hyperparams).load(
-            path, env=env, device=device, custom_objects={"policy_kwargs": policy_kwargs}
-        )
+        variant = hyperparams.get("variant", PLAS_KEYS["variant"])
+        return load_plas(path, env, Path(run_dir) / CVAE_FILE, variant, device=device, **self._latent(hyperparams))
 
     def resume_data(
         self, model: OffPolicyAlgorithm, data: OfflineData, env: gym.Env, hyperparams: dict[str, Any]
@@ -424,103 +391,8 @@ class PLASAlgo(Algo):
         return env.latent_buffer(self.prepare_data(data, own), device=model.device)  # type: ignore[attr-defined]
 
     def save_artifacts(self, model: OffPolicyAlgorithm, env: gym.Env, run_dir: Path) -> dict[str, str]:
-        wrapper = _find_wrapper(model) or env
-        wrapper.save_agent(Path(run_dir) / "agent", model)  # type: ignore[attr-defined]
+        env.save_agent(Path(run_dir) / "agent", model)  # type: ignore[attr-defined]
         return {"agent": "agent", "cvae": CVAE_FILE}
-
-
-def _find_wrapper(model: OffPolicyAlgorithm) -> Any:
-    from sb3_latent.plas import LatentActionWrapper
-
-    vec = model.get_env()
-    if vec is None:
-        return None
-    env = vec.envs[0]  # type: ignore[attr-defined]
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, LatentActionWrapper):
-            return env
-        env = env.env
-    return None
-
-
-# ----------------------------------------------------------------------------------------------
-# The CVAE cache
-# ----------------------------------------------------------------------------------------------
-def dataset_fingerprint(data: OfflineData) -> str:
-    """A hash of the dataset's (observation, action) pairs: what the CVAE is fitted to."""
-    h = hashlib.blake2b(digest_size=16)
-    h.update(str(data.dataset_id).encode())
-    h.update(np.asarray(data.observations.shape, dtype=np.int64).tobytes())
-    h.update(np.ascontiguousarray(data.observations).tobytes())
-    h.update(np.ascontiguousarray(data.actions).tobytes())
-    return h.hexdigest()
-
-
-def cvae_cache_key(data: OfflineData, settings: dict[str, Any]) -> str:
-    payload = json.dumps({"data": dataset_fingerprint(data), "cvae": settings}, sort_keys=True)
-    return hashlib.sha256(payload.encode()).hexdigest()[:20]
-
-
-@contextlib.contextmanager
-def _file_lock(path: Path) -> Iterator[None]:
-    """An exclusive lock (POSIX ``flock``), so parallel seeds train one CVAE, not one each."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as handle:
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - Windows: no lock, the atomic rename still keeps files whole
-            yield
-            return
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
-def cached_cvae(
-    data: OfflineData,
-    settings: dict[str, Any],
-    cache_dir: Path,
-    device: Any,
-    progress_bar: bool = False,
-    verbose: int = 0,
-) -> tuple[Path, dict[str, Any]]:
-    """The CVAE file for ``data`` and ``settings``: trained once, then reused from ``cache_dir/<key>/``."""
-    from stable_baselines3.common.logger import configure
-
-    from sb3_latent.models.cvae import train_cvae
-
-    key = cvae_cache_key(data, settings)
-    folder = Path(cache_dir) / key
-    path = folder / CVAE_FILE
-    with _file_lock(Path(cache_dir) / f"{key}.lock"):
-        if path.is_file():
-            if verbose:
-                print(f"Reusing the CVAE trained for these data and CVAE settings: {path}")
-            return path, {"cvae_cached": True, "cvae_path": str(path)}
-        folder.mkdir(parents=True, exist_ok=True)
-        logger = configure(str(folder), ["csv"])
-        tick = time.perf_counter()
-        cvae = train_cvae(data, device=device, progress_bar=progress_bar, logger=logger, **settings)
-        seconds = time.perf_counter() - tick
-        logger.close()
-        tmp = folder / f".{CVAE_FILE}.{os.getpid()}.tmp"
-        cvae.save(tmp)
-        os.replace(tmp, path)
-        meta = {
-            "dataset": data.dataset_id,
-            "settings": settings,
-            "wall_s": seconds,
-            "gradient_steps_per_s": settings["n_steps"] / seconds if seconds > 0 else None,
-        }
-        (folder / "cvae.json").write_text(json.dumps(meta, indent=2))
-    return path, {
-        "cvae_cached": False,
-        "cvae_path": str(path),
-        "cvae_wall_s": seconds,
-        "cvae_gradient_steps_per_s": meta["gradient_steps_per_s"],
-    }
 
 
 # ----------------------------------------------------------------------------------------------

@@ -1,0 +1,298 @@
+"""``sb3-latent train`` as a Python function: config -> run folder -> :func:`sb3_latent.train_offline`.
+
+:func:`train` merges the zoo config with the command line, builds the model through the
+``--algo`` registry, and hands the run folder's paths (checkpoints, evaluations, best model) to
+the one training loop, :func:`sb3_latent.offline.train_offline`, which also owns the Ctrl-C
+checkpoint and resuming. The benchmark and the analyses call :func:`train` too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sb3_latent.data import load
+from sb3_latent.evaluation import vec_env
+from sb3_latent.offline import latest_checkpoint, train_offline
+from sb3_latent.zoo.algos import Algo, get_algo
+from sb3_latent.zoo.config import ConfigError, default_config_path, load_config_file, select_entry, to_yaml_value
+from sb3_latent.zoo.runs import (
+    CHECKPOINT_DIR,
+    CVAE_CACHE_DIR,
+    EVALUATIONS,
+    FINAL_MODEL,
+    SUMMARY_FILE,
+    make_logger,
+    new_run_dir,
+    parse_hyperparams,
+    read_yaml,
+    run_folder,
+    write_yaml,
+)
+
+
+@dataclass
+class TrainArgs:
+    """The arguments of ``sb3-latent train`` (saved as ``args.yml``)."""
+
+    algo: str
+    dataset: str
+    env: str | None = None
+    conf_file: str | None = None
+    n_timesteps: int | None = None
+    seed: int = 0
+    log_folder: str = "logs"
+    eval_freq: int = 5_000
+    eval_episodes: int = 10
+    device: str = "auto"
+    hyperparams: dict[str, Any] = field(default_factory=dict)
+    tensorboard_log: str | None = None
+    no_progress: bool = False
+    resume: bool = False
+    verbose: int = 1
+
+
+def merged_hyperparams(args: TrainArgs, algo: Algo) -> tuple[dict[str, Any], dict[str, str], str]:
+    """Raw hyperparameters: the config entry, then ``--hyperparams``, then ``--n-timesteps``.
+
+    :return: (raw values, key -> where it came from, a description of the entry used)
+    """
+    path = Path(args.conf_file) if args.conf_file else default_config_path(algo.name)
+    if path is None:
+        raw, entry = {}, f"no zoo_configs/{algo.name}.yml: the algorithm's own defaults"
+        sources: dict[str, str] = {}
+    else:
+        key, raw = select_entry(load_config_file(path), args.dataset, str(path))
+        entry = f"{path} [{key}]"
+        sources = {k: entry for k in raw}
+    for k, v in (args.hyperparams or {}).items():
+        raw[k] = v
+        sources[k] = "--hyperparams"
+    if args.n_timesteps is not None:
+        if args.n_timesteps < 0:
+            raise ConfigError(f"--n-timesteps must be >= 0, got {args.n_timesteps}.")
+        raw["n_timesteps"] = int(args.n_timesteps)
+        sources["n_timesteps"] = "--n-timesteps"
+    return raw, sources, entry
+
+
+def _extra_callbacks(spec: Any) -> list:
+    if not spec:
+        return []
+    try:
+        from rl_zoo3.utils import get_callback_list
+    except ImportError as exc:  # pragma: no cover - rl_zoo3 is installed with the [zoo] extra
+        raise ConfigError("The 'callback' key uses rl_zoo3's syntax: pip install 'sb3-latent[zoo]'.") from exc
+    return get_callback_list({"callback": spec})
+
+
+def _summary(
+    args: TrainArgs,
+    algo: Algo,
+    model: Any,
+    env_name: str,
+    run_dir: Path,
+    wall_s: float,
+    info: dict[str, Any],
+    artifacts: dict[str, str],
+    resumed_from: int | None,
+) -> dict[str, Any]:
+    import stable_baselines3
+    import torch
+
+    import sb3_latent
+
+    timesteps, results, normalized = [], [], []
+    if (run_dir / EVALUATIONS).is_file():
+        with np.load(run_dir / EVALUATIONS) as ev:
+            timesteps = [int(t) for t in ev["timesteps"]]
+            results = [float(np.mean(r)) for r in ev["results"]]
+            if "normalized_scores" in ev:
+                normalized = [float(np.mean(r)) for r in ev["normalized_scores"]]
+    stats = getattr(model, "offline_stats", {}) or {}
+    summary = {
+        "algo": algo.name,
+        "dataset": args.dataset,
+        "env": env_name,
+        "seed": args.seed,
+        "n_timesteps": int(model.num_timesteps),
+        "final_normalized_score": normalized[-1] if normalized else None,
+        "best_normalized_score": max(normalized) if normalized else None,
+        "final_return": results[-1] if results else None,
+        "best_return": max(results) if results else None,
+        "gradient_steps_per_s": stats.get("gradient_steps_per_s"),
+        "wall_s": wall_s,
+        "package_version": sb3_latent.__version__,
+        "n_eval_episodes": args.eval_episodes,
+        "eval_timesteps": timesteps,
+        "resumed_from": resumed_from,
+        "device": str(model.device),
+        "torch_threads": torch.get_num_threads(),
+        "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,  # this process, KiB on Linux
+        "run_dir": str(run_dir),
+        "final_model": FINAL_MODEL,
+        "versions": {
+            "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
+        **{k: v for k, v in info.items() if k.startswith("cvae_")},
+        **artifacts,
+    }
+    return summary
+
+
+def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
+    """Train one run (or ``resume=True``: continue the latest one) and return its ``summary.json`` content.
+
+    Keyword arguments are :class:`TrainArgs` fields: ``train(algo="bc", dataset="sb3-latent/hopper/mixed-v0")``.
+    Ctrl-C saves a checkpoint in the run's ``checkpoints/`` and re-raises ``KeyboardInterrupt``.
+    """
+    args = args or TrainArgs(**kwargs)
+    start = time.perf_counter()
+    algo = get_algo(args.algo)
+    if args.eval_episodes < 1:
+        raise ConfigError(f"--eval-episodes must be >= 1, got {args.eval_episodes}.")
+    if args.tensorboard_log:
+        try:
+            from torch.utils.tensorboard import SummaryWriter  # noqa: F401
+        except ImportError:
+            raise ConfigError("-tb/--tensorboard-log needs tensorboard: pip install tensorboard") from None
+
+    resumed_from: int | None = None
+    checkpoint = None
+    if args.resume:
+        run_dir = run_folder(args.log_folder, algo.name, args.dataset)
+        if (run_dir / SUMMARY_FILE).is_file():
+            summary = json.loads((run_dir / SUMMARY_FILE).read_text())
+            print(f"{run_dir} finished ({summary['n_timesteps']} gradient steps): nothing to resume.")
+            return summary
+        saved_args = read_yaml(run_dir / "args.yml")
+        raw = read_yaml(run_dir / "config.yml")
+        if args.hyperparams or args.conf_file:
+            # The first command line again plus --resume is fine; a changed value is not
+            given, _, _ = merged_hyperparams(args, algo)
+            changed = sorted(
+                k
+                for k in set(given) | set(raw)
+                if k != "n_timesteps" and to_yaml_value(given.get(k)) != raw.get(k)
+            )
+            if changed:
+                raise ConfigError(
+                    f"--resume continues with {run_dir / 'config.yml'}; --hyperparams / -conf cannot change "
+                    f"{', '.join(changed)} (start a new run instead)."
+                )
+        if args.n_timesteps is not None:
+            raw["n_timesteps"] = int(args.n_timesteps)
+        # The run's own protocol: same seed, env and evaluation (evaluations.npz rows keep one width)
+        args.seed, args.env = saved_args.get("seed", args.seed), saved_args.get("env")
+        args.eval_freq = int(saved_args.get("eval_freq", args.eval_freq))
+        args.eval_episodes = int(saved_args.get("eval_episodes", args.eval_episodes))
+        args.tensorboard_log = args.tensorboard_log or saved_args.get("tensorboard_log")
+        hp = algo.check(raw)
+        checkpoint = latest_checkpoint(run_dir / CHECKPOINT_DIR)
+        if checkpoint is None:
+            print(f"{run_dir} has no checkpoint yet: training it again from step 0.")
+        entry = saved_args.get("config_entry", "config.yml")
+    else:
+        raw, sources, entry = merged_hyperparams(args, algo)
+        hp = algo.check(raw, sources)
+
+    parsed = parse_hyperparams(hp)
+    env_kwargs = dict(parsed.get("env_kwargs") or {})
+    data = load(args.dataset)
+    base_env = data.make_env(env_id=args.env, **env_kwargs)
+    env_name = args.env or (base_env.spec.id if base_env.spec is not None else "unknown")
+    if not args.resume:
+        run_dir = new_run_dir(args.log_folder, algo.name, args.dataset)  # only once the config, the data and the env are known to be good
+
+    if checkpoint is None:
+        saved = {k: to_yaml_value(v) for k, v in hp.items()}
+        write_yaml(run_dir / "config.yml", saved)
+        args_out = {k: to_yaml_value(v) for k, v in asdict(args).items()}
+        args_out.update(
+            config_entry=entry, env_id=env_name, package_version=__import__("sb3_latent").__version__
+        )
+        write_yaml(run_dir / "args.yml", args_out)
+        print(f"Log path: {run_dir}")
+    else:
+        print(f"Resuming {run_dir} from {checkpoint.name}")
+
+    progress = not args.no_progress
+    info: dict[str, Any] = {}
+    if checkpoint is None:
+        try:
+            built = algo.build(
+                parsed,
+                data,
+                base_env,
+                device=args.device,
+                seed=args.seed,
+                verbose=args.verbose,
+                run_dir=run_dir,
+                cache_dir=Path(os.environ.get("SB3_LATENT_CVAE_CACHE") or Path(args.log_folder) / CVAE_CACHE_DIR),
+                progress_bar=progress,
+            )
+        except BaseException:
+            if not args.resume:  # no half-made run folder for --resume to find
+                shutil.rmtree(run_dir, ignore_errors=True)
+            raise
+        model, train_data, info = built.model, built.train_data, built.info
+        model_env = built.eval_env
+    else:
+        model, model_env = algo.load(checkpoint, base_env, run_dir, parsed, device=args.device)
+        train_data = algo.resume_data(model, data, model_env, parsed)
+        resumed_from = int(model.num_timesteps)
+
+    tb_dir = None
+    if args.tensorboard_log:
+        tb_dir = Path(args.tensorboard_log) / algo.name / run_dir.name
+    model.set_logger(make_logger(run_dir, args.verbose, tb_dir, keep_until=resumed_from))
+
+    eval_env = algo.wrap_env(data.make_env(env_id=args.env, **env_kwargs), run_dir, parsed)
+    remaining = max(0, int(parsed["n_timesteps"]) - int(model.num_timesteps))
+    train_offline(
+        model,
+        train_data,
+        remaining,
+        eval_env=vec_env(eval_env, args.seed + 10_000),
+        eval_freq=max(args.eval_freq, 0),  # 0: only the final evaluation
+        n_eval_episodes=args.eval_episodes,
+        callback=_extra_callbacks(parsed.get("callback")),
+        progress_bar=progress,
+        log_interval=args.eval_freq if 0 < args.eval_freq < 1000 else 1000,
+        checkpoint_dir=run_dir / CHECKPOINT_DIR,
+        checkpoint_freq=args.eval_freq if args.eval_freq > 0 else 10_000,
+        best_model_save_path=run_dir,
+        eval_log_path=run_dir,
+        reset_num_timesteps=checkpoint is None,
+        tb_log_name=run_dir.name,
+        final_evaluation=True,
+    )
+    model.save(run_dir / FINAL_MODEL)
+    artifacts = algo.save_artifacts(model, model_env, run_dir)
+    model.logger.close()
+    summary = _summary(
+        args, algo, model, env_name, run_dir, time.perf_counter() - start, info, artifacts, resumed_from
+    )
+    (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+    if args.verbose:
+        score = summary["final_normalized_score"]
+        print(
+            f"Finished {run_dir}: final return {summary['final_return']:.1f}"
+            + (
+                f", normalized score {score:.1f} (best {summary['best_normalized_score']:.1f})"
+                if score is not None
+                else ""
+            )
+        )
+    return summary
