@@ -20,7 +20,7 @@ from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
 import sb3_latent.data as sd
-from sb3_latent.plas.cache import cvae_cache_key
+from sb3_latent.plas.cache import cvae_cache_key, cvae_settings
 from sb3_latent.zoo import plotting, rollout, runs, training
 from sb3_latent.zoo.algos import ALGOS, PLAS_KEYS, get_algo
 from sb3_latent.zoo.config import (
@@ -524,7 +524,8 @@ def test_plas_runs_both_stages_and_reuses_the_cvae(hopper_id, tmp_path):
     assert third["cvae_cached"] is False and len([p for p in cache.iterdir() if p.is_dir()]) == 2
 
     data = sd.load(hopper_id)
-    settings = get_algo("plas").cvae_settings({**PLAS_KEYS, "normalize_observations": True, **TINY["plas"]})
+    own = {**PLAS_KEYS, **TINY["plas"]}
+    settings = cvae_settings(**get_algo("plas").cvae_kwargs(own), normalize_observations=True)
     assert Path(first["cvae_path"]).parent.name == cvae_cache_key(data, settings)
 
     # the deployable agent acts in the raw env; enjoy replays the run in the latent wrapper

@@ -32,65 +32,10 @@ from sb3_latent.data import OfflineData
 from sb3_latent.plas.agent import CVAE_FILE
 from sb3_latent.plas.pipeline import VARIANTS as PLAS_VARIANTS
 from sb3_latent.zoo.config import ConfigError
+from sb3_latent.zoo.keys import COMMON_KEYS, DATA_KEYS, HARMLESS_VALUES, PLAS_KEYS, REJECTED_KEYS
 
-#: keys an rl-zoo config may hold that make no sense offline, with the reason given to the user
-REJECTED_KEYS: dict[str, str] = {
-    "normalize": "VecNormalize statistics come from env rollouts. Offline, observations are z-scored inside "
-    "the model with the dataset's mean/std (normalize_observations, on by default) and saved with it.",
-    "frame_stack": "the model sees the dataset's observations as they were recorded; stacked frames would "
-    "have to be in the dataset.",
-    "n_envs": "offline training steps no env, and evaluation runs one env (--eval-episodes episodes).",
-    "save_replay_buffer": "the dataset is the replay buffer; nothing is collected, so nothing is saved.",
-    "buffer_size": "the dataset is the replay buffer (an OfflineReplayBuffer of exactly its transitions).",
-    "replay_buffer_class": "the dataset is the replay buffer (an OfflineReplayBuffer of exactly its transitions).",
-    "replay_buffer_kwargs": "the dataset is the replay buffer (an OfflineReplayBuffer of exactly its transitions).",
-    "optimize_memory_usage": "the dataset is the replay buffer (an OfflineReplayBuffer of exactly its transitions).",
-    "learning_starts": "online only: offline, every timestep is one gradient step on the dataset.",
-    "train_freq": "online only: offline, every timestep is one gradient step on the dataset.",
-    "gradient_steps": "online only: offline, every timestep is one gradient step on the dataset.",
-    "n_steps": "n-step returns need the NStepReplayBuffer of online collection.",
-    "action_noise": "exploration noise: offline no action is taken in the env while training.",
-    "noise_type": "exploration noise: offline no action is taken in the env while training.",
-    "noise_std": "exploration noise: offline no action is taken in the env while training.",
-    "use_sde": "exploration (gSDE): offline no action is taken in the env while training.",
-    "sde_sample_freq": "exploration (gSDE): offline no action is taken in the env while training.",
-    "use_sde_at_warmup": "exploration (gSDE): offline no action is taken in the env while training.",
-    "env_wrapper": "a wrapper would change the spaces the dataset was recorded in; use env_kwargs for the eval env.",
-    "vec_env_wrapper": "a wrapper would change the spaces the dataset was recorded in; use env_kwargs for the eval env.",
-    "seed": "set it with --seed.",
-    "device": "set it with --device.",
-    "verbose": "the CLI sets it.",
-    "tensorboard_log": "set it with -tb / --tensorboard-log.",
-}
-#: values of rejected keys that change nothing offline, dropped silently (rl-zoo files often carry them)
-HARMLESS_VALUES: dict[str, tuple] = {
-    "normalize": (False, None),
-    "n_envs": (1, None),
-    "frame_stack": (None, 0, 1),
-}
 #: constructor arguments the runner passes itself
 _RUNNER_ARGS = {"self", "policy", "env", "dataset", "_init_setup_model", "args", "kwargs"}
-
-#: keys of every algorithm, consumed by the runner: name -> default
-COMMON_KEYS: dict[str, Any] = {
-    "n_timesteps": 1_000_000,  # gradient steps
-    "env_kwargs": None,  # keyword arguments of the eval env
-    "callback": None,  # extra SB3 callbacks, rl-zoo syntax (rl_zoo3.utils.get_callback_list)
-}
-#: data keys of algorithms that do not normalise from the dataset themselves
-DATA_KEYS: dict[str, Any] = {"normalize_observations": True, "reward_scale": 1.0, "reward_shift": 0.0}
-#: the PLAS stages' own keys (CVAE and latent space); plas_p adds ``phi``
-PLAS_KEYS: dict[str, Any] = {
-    "variant": "stock",  # benchmarks/README.md: within noise of "reference", and stock TD3 is preferred
-    "cvae_n_timesteps": 500_000,
-    "cvae_batch_size": 100,
-    "cvae_learning_rate": 1e-4,
-    "cvae_hidden_sizes": [750, 750],
-    "cvae_latent_dim": None,
-    "cvae_kl_weight": 0.5,
-    "cvae_seed": 0,
-    "max_latent_action": 2.0,
-}
 
 
 @dataclass
@@ -126,6 +71,21 @@ def _coerce_ints(hyperparams: dict[str, Any], defaults: dict[str, Any]) -> None:
         is_int = isinstance(default, int) and not isinstance(default, bool)
         if is_int and isinstance(value, float) and value.is_integer():
             hyperparams[key] = int(value)
+
+
+@dataclass
+class BuildOptions:
+    """How the runner builds a model: SB3's ``seed`` / ``device`` / ``verbose``, and where PLAS keeps its CVAE."""
+
+    device: str = "auto"
+    seed: int | None = None
+    verbose: int = 0
+    run_dir: Path | None = None
+    cache_dir: Path | None = None
+    progress_bar: bool = False
+
+    def model_kwargs(self) -> dict[str, Any]:
+        return {"seed": self.seed, "device": self.device, "verbose": self.verbose}
 
 
 class Algo:
@@ -193,27 +153,21 @@ class Algo:
             return data.normalization_policy_kwargs(**kwargs)
         return kwargs or None
 
-    def build(
-        self,
-        hyperparams: dict[str, Any],
-        data: OfflineData,
-        env: gym.Env,
-        *,
-        device: str = "auto",
-        seed: int | None = None,
-        verbose: int = 0,
-        run_dir: Path | None = None,
-        cache_dir: Path | None = None,
-        progress_bar: bool = False,
-    ) -> Built:
-        """Build the model (no training) on ``env`` (the dataset's spaces) from parsed hyperparameters."""
+    def build(self, hyperparams: dict[str, Any], data: OfflineData, env: gym.Env, **options: Any) -> Built:
+        """Build the model (no training) on ``env`` (the dataset's spaces) from parsed hyperparameters.
+
+        :param options: :class:`BuildOptions` fields (``device``, ``seed``, ``verbose``, ``run_dir``...).
+        """
         ctor, own = self.split(hyperparams)
+        return self._build(hyperparams, ctor, own, data, env, BuildOptions(**options))
+
+    def _build(
+        self, hyperparams: dict[str, Any], ctor: dict[str, Any], own: dict[str, Any], data: OfflineData, env: gym.Env,
+        opts: BuildOptions,
+    ) -> Built:  # fmt: skip
         data = self.prepare_data(data, own)
-        cls = self.model_class(hyperparams)
         ctor["policy_kwargs"] = self.policy_kwargs(data, ctor, own)
-        model = cls(
-            own["policy"], env, seed=seed, device=device, verbose=verbose, **self.fixed_kwargs(), **ctor
-        )
+        model = self.model_class(hyperparams)(own["policy"], env, **opts.model_kwargs(), **self.fixed_kwargs(), **ctor)
         return Built(model, self.train_data(model, data), env)
 
     def fixed_kwargs(self) -> dict[str, Any]:
@@ -311,63 +265,39 @@ class PLASAlgo(Algo):
             keys["phi"] = 0.05
         return keys
 
-    def cvae_settings(self, own: dict[str, Any]) -> dict[str, Any]:
-        """``cvae_*`` keys -> :func:`sb3_latent.plas.cache.cvae_settings` (what the CVAE cache is keyed by)."""
-        from sb3_latent.plas.cache import cvae_settings
-
-        return cvae_settings(
-            **{k[len("cvae_") :]: v for k, v in own.items() if k.startswith("cvae_") and k != "cvae_n_timesteps"},
-            n_steps=own["cvae_n_timesteps"],
-            normalize_observations=own["normalize_observations"],
-        )
+    def cvae_kwargs(self, own: dict[str, Any]) -> dict[str, Any]:
+        """``cvae_*`` keys -> ``make_plas``'s ``cvae_kwargs`` (``train_cvae``'s arguments)."""
+        kwargs = {k[len("cvae_") :]: v for k, v in own.items() if k.startswith("cvae_") and k != "cvae_n_timesteps"}
+        return {**kwargs, "n_steps": own["cvae_n_timesteps"]}
 
     def _latent(self, hyperparams: dict[str, Any]) -> dict[str, float]:
         phi = float(hyperparams.get("phi", 0.05)) if self.perturbation else 0.0
         return {"max_latent_action": float(hyperparams.get("max_latent_action", PLAS_KEYS["max_latent_action"])),
                 "phi": phi}  # fmt: skip
 
-    def build(
-        self,
-        hyperparams: dict[str, Any],
-        data: OfflineData,
-        env: gym.Env,
-        *,
-        device: str = "auto",
-        seed: int | None = None,
-        verbose: int = 0,
-        run_dir: Path | None = None,
-        cache_dir: Path | None = None,
-        progress_bar: bool = False,
-    ) -> Built:
-        from stable_baselines3.common.utils import get_device
-
+    def _build(
+        self, hyperparams: dict[str, Any], ctor: dict[str, Any], own: dict[str, Any], data: OfflineData, env: gym.Env,
+        opts: BuildOptions,
+    ) -> Built:  # fmt: skip
         from sb3_latent.plas import make_plas
-        from sb3_latent.plas.cache import cached_cvae
 
-        if run_dir is None:
+        if opts.run_dir is None:
             raise ValueError("PLAS needs a run folder to keep its CVAE in")
-
-        ctor, own = self.split(hyperparams)
-        # The CVAE sees the dataset as recorded (its cache key ignores rewards); the critic the scaled rewards
-        cvae_path, info = cached_cvae(
-            data, self.cvae_settings(own), Path(cache_dir or Path(run_dir) / "cvae_cache"), get_device(device),
-            progress_bar, verbose,
-        )  # fmt: skip
         setup = make_plas(
-            self.prepare_data(data, own),
+            self.prepare_data(data, own),  # the CVAE's cache key ignores rewards: scaled ones reuse it
             variant=own["variant"],
-            cvae=cvae_path,
+            cvae_kwargs=self.cvae_kwargs(own),
+            cache_dir=opts.cache_dir or Path(opts.run_dir) / "cvae_cache",
             normalize_observations=own["normalize_observations"],
             env=env,
-            cvae_dir=run_dir,
-            seed=seed,
-            device=device,
-            verbose=verbose,
+            cvae_dir=opts.run_dir,
             policy=own["policy"],
+            progress_bar=opts.progress_bar,
+            **opts.model_kwargs(),
             **self._latent(hyperparams),
             **ctor,
         )
-        return Built(setup.model, setup.buffer, setup.env, info)
+        return Built(setup.model, setup.buffer, setup.env, setup.info)
 
     def wrap_env(
         self, env: gym.Env, run_dir: Path, hyperparams: dict[str, Any], device: str = "cpu"
