@@ -34,6 +34,9 @@ from sb3_latent.plas.policies import LatentTD3Policy
 from sb3_latent.plas.wrapper import LatentActionWrapper
 
 VARIANTS = ("reference", "stock", "latent_critic")
+#: the TD3 stage's settings in the reference code (../shared/specs/plas.md), also for stock TD3;
+#: LatentTD3Policy's actor learns at 0.1 times learning_rate (critic 1e-3, actor 1e-4)
+TD3_DEFAULTS: dict[str, Any] = {"learning_rate": 1e-3, "batch_size": 100, "policy_delay": 1, "target_policy_noise": 0.0}
 
 
 class PLASSetup(NamedTuple):
@@ -90,7 +93,8 @@ def make_plas(
     :param cvae_dir: When given, the CVAE file is copied to ``cvae_dir/cvae.safetensors`` and the
         model refers to that copy (a run folder that survives clearing the cache).
     :param td3_kwargs: Arguments of ``TD3`` / ``PLAS`` (``batch_size``, ``learning_rate``,
-        ``policy_kwargs`` such as ``net_arch``...).
+        ``policy_kwargs`` such as ``net_arch``...); unset ones take :data:`TD3_DEFAULTS` (the
+        reference code's), then SB3's.
     """
     cls = plas_class(variant)
     info: dict[str, Any] = {}
@@ -121,7 +125,7 @@ def make_plas(
     if policy in ("LatentTD3Policy", "MlpPolicy"):
         policy = LatentTD3Policy  # stock TD3 knows no alias for it
     # buffer_size=1: nothing dataset-sized is allocated; the latent buffer replaces it
-    td3_kwargs = {"buffer_size": 1, "learning_starts": 0, **td3_kwargs}
+    td3_kwargs = {**TD3_DEFAULTS, "buffer_size": 1, "learning_starts": 0, **td3_kwargs}
     model = cls(
         policy, wrapped, seed=seed, device=device, verbose=verbose, policy_kwargs=policy_kwargs, **td3_kwargs
     )
