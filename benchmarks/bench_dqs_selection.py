@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from sb3_latent.analysis import evaluate_candidates
 from sb3_latent.data import load
-from sb3_latent.zoo.runner import load_run
+from sb3_latent.zoo.runs import load_run
 
 SELECTIONS = ("softmax", "argmax")
 

@@ -2,8 +2,17 @@
 
 __version__ = "0.1.0"
 
-from sb3_latent import data  # noqa: E402
-from sb3_latent.evaluation import evaluate  # noqa: E402
-from sb3_latent.offline import latest_checkpoint, resume_offline, train_offline  # noqa: E402
+from sb3_latent._lazy import lazy_getattr  # noqa: E402
+
+#: public name -> module holding it; loaded on first use, so `sb3-latent --help` imports no torch
+_LAZY = {
+    "data": "data",
+    "evaluate": "evaluation",
+    "latest_checkpoint": "offline",
+    "resume_offline": "offline",
+    "train_offline": "offline",
+}
 
 __all__ = ["__version__", "data", "evaluate", "latest_checkpoint", "resume_offline", "train_offline"]
+
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -21,7 +21,7 @@ from sb3_latent.analysis import (
     tail_weights,
 )
 from sb3_latent.benchmark import AlgoSpec, Cell, CellResult
-from sb3_latent.zoo import runner
+from sb3_latent.zoo import training
 
 TINY_TD3 = {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"}
 TINY_PLAS = {**TINY_TD3, "cvae_n_timesteps": 20, "cvae_hidden_sizes": [16, 16]}
@@ -34,7 +34,7 @@ TINY_DQS = {
 
 
 def _train(log_folder, algo, dataset, hyperparams, n=20):
-    summary = runner.train(
+    summary = training.train(
         algo=algo,
         dataset=dataset,
         log_folder=str(log_folder),

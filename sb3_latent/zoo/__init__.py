@@ -7,8 +7,7 @@
 
 from __future__ import annotations
 
-from typing import Any
-
+from sb3_latent._lazy import lazy_getattr
 from sb3_latent.zoo.config import ConfigError
 
 __all__ = ["ConfigError", "TrainArgs", "enjoy", "get_algo", "load_run", "plot_runs", "train"]
@@ -23,10 +22,4 @@ _LAZY = {
     "get_algo": "algos",
 }
 
-
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(f"sb3_latent.zoo.{_LAZY[name]}"), name)
-    raise AttributeError(f"module 'sb3_latent.zoo' has no attribute {name!r}")
+__getattr__ = lazy_getattr(__name__, _LAZY)

@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
 
-from sb3_latent.cli import HelpFormatter, command
+from sb3_latent.cli_utils import HelpFormatter, print_error
 
 ALGO_HELP = (
     "plas, plas_p (with perturbation), dqs, diffusion_ql, diffusion_bc, bc, td3 (plain offline TD3), "
@@ -60,6 +59,13 @@ def _hyperparam(value: str) -> str:
     return value
 
 
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """Add the ``train``, ``enjoy`` and ``plot`` sub-commands to ``sub``."""
+    _train_parser(sub)
+    _enjoy_parser(sub)
+    _plot_parser(sub)
+
+
 def _add_run_selection(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", required=True, type=_algo, metavar="ALGO", help=f"{ALGO_HELP} (required)")
     p.add_argument(
@@ -77,7 +83,6 @@ def _add_run_selection(p: argparse.ArgumentParser) -> None:
     )
 
 
-@command("train")
 def _train_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
@@ -149,11 +154,6 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_train)
 
 
-def _error(command_name: str, exc: BaseException) -> int:
-    print(f"sb3-latent {command_name}: error: {exc}", file=sys.stderr)
-    return 2
-
-
 def _known_errors() -> tuple[type[BaseException], ...]:
     from sb3_latent.data import DatasetError
     from sb3_latent.zoo.config import ConfigError
@@ -163,7 +163,7 @@ def _known_errors() -> tuple[type[BaseException], ...]:
 
 def _run_train(args: argparse.Namespace) -> int:
     from sb3_latent.zoo.config import parse_hyperparams_arg
-    from sb3_latent.zoo.runner import TrainArgs, train
+    from sb3_latent.zoo.training import TrainArgs, train
 
     try:
         hyperparams = parse_hyperparams_arg(args.hyperparams)
@@ -192,7 +192,7 @@ def _run_train(args: argparse.Namespace) -> int:
         )
         return 130
     except _known_errors() as exc:
-        return _error("train", exc)
+        return print_error("train", exc)
     except RuntimeError as exc:
         if type(exc).__name__ == "CriticDivergenceError":
             print(f"sb3-latent train: {exc}", file=sys.stderr)
@@ -201,7 +201,6 @@ def _run_train(args: argparse.Namespace) -> int:
     return 0
 
 
-@command("enjoy")
 def _enjoy_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "enjoy",
@@ -235,7 +234,7 @@ def _enjoy_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_enjoy(args: argparse.Namespace) -> int:
-    from sb3_latent.zoo.runner import enjoy
+    from sb3_latent.zoo.rollout import enjoy
 
     try:
         enjoy(
@@ -249,11 +248,10 @@ def _run_enjoy(args: argparse.Namespace) -> int:
             record_video=args.record_video,
         )
     except _known_errors() as exc:
-        return _error("enjoy", exc)
+        return print_error("enjoy", exc)
     return 0
 
 
-@command("plot")
 def _plot_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "plot",
@@ -277,17 +275,11 @@ def _plot_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_plot(args: argparse.Namespace) -> int:
-    from sb3_latent.zoo.runner import plot_runs
+    from sb3_latent.zoo.plotting import plot_runs
 
     try:
         out = plot_runs(args.log_dirs, args.output)
     except _known_errors() as exc:
-        return _error("plot", exc)
+        return print_error("plot", exc)
     print(f"Wrote {out}")
     return 0
-
-
-def main(argv: list[str] | None = None) -> Any:
-    from sb3_latent.cli import main as cli_main
-
-    return cli_main(argv)

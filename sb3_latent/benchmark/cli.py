@@ -1,0 +1,91 @@
+"""``sb3-latent benchmark``, and the flags every grid command shares (:func:`add_grid_flags`, :func:`grid_call`)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from sb3_latent import benchmark
+from sb3_latent.cli_utils import HelpFormatter
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """Add the ``benchmark`` sub-command to ``sub``."""
+    p = sub.add_parser(
+        "benchmark",
+        help="run an algorithms x datasets x seeds grid on Ray and write score tables and plots",
+        formatter_class=HelpFormatter,
+        description=benchmark.__doc__,
+    )
+    p.add_argument(
+        "--algos", nargs="+", required=True,
+        help="algorithm names as for `sb3-latent train --algo`, or labelled variants LABEL=ALGO:key=value,... "
+        "(e.g. plas_latent=plas:variant=latent_critic)",
+    )
+    p.add_argument("--datasets", nargs="+", required=True, help="Minari dataset ids")
+    add_grid_flags(p, "logs/benchmark", "benchmarks/results/grid")
+    p.set_defaults(func=_run_benchmark)
+
+
+def add_grid_flags(p: argparse.ArgumentParser, log_default: str, out_default: str) -> None:
+    """The flags every grid command shares (seeds, budget, folders, train options, Ray resources)."""
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--n-timesteps", type=int, required=True, help="gradient steps per run")
+    p.add_argument("-f", "--log-folder", default=log_default, help="where the run folders go")
+    p.add_argument("--out", default=out_default, help="where the tables and PNGs go")
+    p.add_argument("--eval-freq", type=int, default=None, help="passed to train (gradient steps)")
+    p.add_argument("--eval-episodes", type=int, default=None, help="passed to train")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--hyperparams", nargs="*", default=[], metavar="KEY:VALUE", help="passed to every run")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else a local Ray)")
+    p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
+    p.add_argument("--cpus-per-run", type=int, default=1, help="CPUs (and torch threads) per run")
+    p.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs per run")
+
+
+def grid_call(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
+    """From :func:`add_grid_flags`' values: the extra ``train`` arguments and ``run_grid``'s Ray keywords."""
+    extra = ["--device", args.device]
+    if args.eval_freq is not None:
+        extra += ["--eval-freq", str(args.eval_freq)]
+    if args.eval_episodes is not None:
+        extra += ["--eval-episodes", str(args.eval_episodes)]
+    if args.hyperparams:
+        extra += ["--hyperparams", *args.hyperparams]
+    ray_kwargs = {
+        "address": args.address,
+        "num_cpus": args.num_cpus,
+        "cpus_per_run": args.cpus_per_run,
+        "gpus_per_run": args.gpus_per_run,
+    }
+    return extra, ray_kwargs
+
+
+def _run_benchmark(args: argparse.Namespace) -> int:
+    """Run ``sb3-latent benchmark``: the grid, then its report; exit code 1 when a cell failed."""
+    from sb3_latent.benchmark.grid import run_grid
+    from sb3_latent.benchmark.report import write_report
+
+    extra, ray_kwargs = grid_call(args)
+    t0 = time.perf_counter()
+    results = run_grid(args.algos, args.datasets, args.seeds, args.n_timesteps, args.log_folder, extra, **ray_kwargs)
+    files = write_report(results, args.out)
+    return print_outcome(results, files, "table_md", f"grid of {len(results)} cells", t0)
+
+
+def print_outcome(results: Sequence[Any], files: Mapping[str, Path], table_key: str, counted: str, t0: float) -> int:
+    """Print a grid command's table (``files[table_key]``), its failed cells and the files written.
+
+    :param counted: how the last line counts the cells, e.g. ``grid of 6 cells``.
+    :param t0: the ``time.perf_counter()`` of the command's start.
+    :return: the exit code, 1 when a cell failed, else 0.
+    """
+    print(files[table_key].read_text())
+    failed = [r for r in results if r.status == "failed"]
+    for r in failed:
+        print(f"FAILED {r.cell.name}: see {r.log_path}")
+    print(f"{counted} in {time.perf_counter() - t0:.0f} s; wrote {', '.join(str(p) for p in files.values())}")
+    return 1 if failed else 0

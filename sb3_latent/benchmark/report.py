@@ -1,0 +1,160 @@
+"""The grid's report: one row per (dataset, algorithm) over seeds, as Markdown and CSV, curves and bars."""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from sb3_latent.benchmark.grid import CellResult
+
+
+def _mean_std(values: list[float | None]) -> tuple[float, float]:
+    """Mean and population std of the values that are not None (NaN, NaN when none is)."""
+    arr = np.asarray([v for v in values if v is not None], dtype=np.float64)
+    if arr.size == 0:
+        return float("nan"), float("nan")
+    return float(arr.mean()), float(arr.std())
+
+
+def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
+    """One row per (dataset, algo): scores as mean and std over seeds (population std, as papers report)."""
+    groups: dict[tuple[str, str], list[CellResult]] = {}
+    for r in results:
+        groups.setdefault((r.cell.dataset, r.cell.algo), []).append(r)
+    rows = []
+    for (dataset, algo), group in groups.items():
+        ok = [r.summary for r in group if r.status in ("done", "skipped")]
+        final = _mean_std([s.get("final_normalized_score") for s in ok])
+        best = _mean_std([s.get("best_normalized_score") for s in ok])
+        ret = _mean_std([s.get("final_return") for s in ok])
+        rows.append(
+            {
+                "dataset": dataset,
+                "algo": algo,
+                "seeds": len(ok),
+                "failed": len(group) - len(ok),
+                "final_score_mean": final[0],
+                "final_score_std": final[1],
+                "best_score_mean": best[0],
+                "best_score_std": best[1],
+                "final_return_mean": ret[0],
+                "final_return_std": ret[1],
+                "gradient_steps_per_s": _mean_std([s.get("gradient_steps_per_s") for s in ok])[0],
+                "wall_s": _mean_std([s.get("wall_s") for s in ok])[0],
+                "peak_memory_mb": max([s.get("peak_memory_mb") or 0.0 for s in ok], default=float("nan")),
+            }
+        )
+    return rows
+
+
+def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
+    """The rows of :func:`aggregate` as a Markdown table, scores as mean ± std over seeds."""
+    head = "| dataset | algorithm | final score | best score | final return | grad steps/s | wall s | peak MB | seeds |"
+    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        seeds = f"{r['seeds']}" + (f" ({r['failed']} failed)" if r["failed"] else "")
+        lines.append(
+            f"| {r['dataset']} | {r['algo']} | {r['final_score_mean']:.1f} ± {r['final_score_std']:.1f} "
+            f"| {r['best_score_mean']:.1f} ± {r['best_score_std']:.1f} | {r['final_return_mean']:.0f} ± {r['final_return_std']:.0f} "
+            f"| {r['gradient_steps_per_s']:.1f} | {r['wall_s']:.0f} | {r['peak_memory_mb']:.0f} | {seeds} |"
+        )
+    return "\n".join(lines)
+
+
+def to_csv(rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    """Write ``rows`` (dicts with the same keys) as a CSV file with a header; returns ``path``."""
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["dataset"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def plot_learning_curves(results: Sequence[CellResult], out_dir: Path) -> list[Path]:
+    """One PNG per dataset, ``curves_<dataset slug>.png``: evaluation score per algorithm, mean +/- std over seeds.
+
+    The normalized score when every run on the dataset has one, else the mean return.
+    """
+    from sb3_latent.zoo.plotting import plot_curves, read_curve
+    from sb3_latent.zoo.runs import dataset_slug
+
+    paths = []
+    for dataset in sorted({r.cell.dataset for r in results}):
+        on_dataset = [r for r in results if r.cell.dataset == dataset]
+        runs = {
+            algo: [r.run_dir for r in on_dataset if r.cell.algo == algo and r.run_dir and read_curve(r.run_dir, False)]
+            for algo in sorted({r.cell.algo for r in on_dataset})
+        }
+        normalized = all(read_curve(run) is not None for group in runs.values() for run in group)
+        curves = {algo: [read_curve(run, normalized) for run in group] for algo, group in runs.items()}
+        ylabel = "normalized score" if normalized else "mean return"
+        paths.append(plot_curves(curves, out_dir / f"curves_{dataset_slug(dataset)}.png", title=dataset, ylabel=ylabel))
+    return paths
+
+
+def pyplot() -> Any:
+    """``matplotlib.pyplot`` on the Agg backend (files only, no display)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Lay ``fig`` out, write it to ``path`` (100 dpi) and close it; returns the path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def plot_bars(rows: Sequence[dict[str, Any]], path: Path) -> Path:
+    """A bar chart of the final normalized score (mean ± std) per dataset and algorithm."""
+    plt = pyplot()
+    datasets = sorted({r["dataset"] for r in rows})
+    algos = sorted({r["algo"] for r in rows})
+    width = 0.8 / max(1, len(algos))
+    fig, ax = plt.subplots(figsize=(max(6, 2 * len(datasets)), 4))
+    for i, algo in enumerate(algos):
+        by_ds = {r["dataset"]: r for r in rows if r["algo"] == algo}
+        means = [by_ds[d]["final_score_mean"] if d in by_ds else np.nan for d in datasets]
+        stds = [by_ds[d]["final_score_std"] if d in by_ds else 0.0 for d in datasets]
+        ax.bar(np.arange(len(datasets)) + i * width, means, width, yerr=stds, label=algo, capsize=2)
+    ax.set_xticks(np.arange(len(datasets)) + width * (len(algos) - 1) / 2, datasets, rotation=15, fontsize=8)
+    ax.set(ylabel="final normalized score")
+    ax.legend(fontsize=8)
+    return save_figure(fig, path)
+
+
+def write_report(results: Sequence[CellResult], out_dir: str | Path) -> dict[str, Path]:
+    """Write ``table.md``, ``table.csv``, ``failures.md``, the curves and the bar chart into ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = aggregate(results)
+    files = {"table_md": out / "table.md", "table_csv": out / "table.csv", "bars": out / "scores.png"}
+    files["table_md"].write_text(to_markdown(rows) + "\n")
+    to_csv(rows, files["table_csv"])
+    plot_bars(rows, files["bars"])
+    for path in plot_learning_curves(results, out):
+        files[path.stem] = path
+    failed = [r for r in results if r.status == "failed"]
+    if failed:
+        files["failures"] = out / "failures.md"
+        files["failures"].write_text(
+            "\n".join(f"- {r.cell.name}: log {r.log_path}\n\n```\n{(r.error or '')[-800:]}\n```" for r in failed) + "\n"
+        )
+    cells = [{"algo": r.cell.algo, **asdict(r.cell), "status": r.status, "run_dir": r.run_dir} for r in results]
+    (out / "cells.json").write_text(json.dumps(cells, indent=1))
+    return files
