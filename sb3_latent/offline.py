@@ -14,7 +14,7 @@ import re
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -22,7 +22,10 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv
+from typing_extensions import Self
 
 from sb3_latent.data import DatasetError, OfflineData
 from sb3_latent.evaluation import OfflineEvalCallback, find_callbacks
@@ -242,6 +245,37 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
     """
 
     dataset: OfflineData | None = None
+    #: ``learn()``'s default ``tb_log_name``
+    default_tb_log_name: ClassVar[str] = "run"
+
+    def __init__(
+        self,
+        policy: str | type[BasePolicy],
+        env: GymEnv | str | None,
+        learning_rate: float | Schedule,
+        **off_policy_kwargs: Any,
+    ):
+        """SB3's ``OffPolicyAlgorithm`` with what is fixed offline, where no env is stepped for data.
+
+        A replay buffer of one transition (never allocated: the dataset's own buffer replaces it in
+        ``learn()``), no warm-up, ``train_freq=1`` and ``gradient_steps=1`` (unused:
+        :func:`train_offline` calls ``train()`` itself), no gSDE, Box actions only.
+
+        :param off_policy_kwargs: the remaining ``OffPolicyAlgorithm`` arguments (``batch_size``,
+            ``tau``, ``gamma``, ``policy_kwargs``, ``verbose``, ``seed``, ``device``...).
+        """
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]
+            learning_rate,
+            buffer_size=1,
+            learning_starts=0,
+            train_freq=1,
+            gradient_steps=1,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+            **off_policy_kwargs,
+        )
 
     def set_dataset(self, dataset: OfflineData | None) -> None:
         if dataset is not None:
@@ -256,23 +290,34 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         total_timesteps: int,
         callback: BaseCallback | list[BaseCallback] | None = None,
         log_interval: int = 1_000,
-        tb_log_name: str = "run",
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
+        dataset: OfflineData | None = None,
         **train_offline_kwargs: Any,
-    ) -> OfflineAlgorithm:
+    ) -> Self:
         """``total_timesteps`` gradient steps on the attached dataset (the env only evaluates).
 
-        Extra keyword arguments go to :func:`train_offline` (``eval_env``, ``eval_freq``,
-        ``checkpoint_dir``...).
+        Runs :func:`train_offline` (callbacks, logger, progress bar, evaluation, checkpoints as
+        there; ``log_interval`` counts gradient steps); extra keyword arguments go to it
+        (``eval_env``, ``eval_freq``, ``n_eval_episodes``, ``checkpoint_dir``...). A model loaded
+        without an env gets ``dataset.make_env()``.
+
+        :param tb_log_name: default :attr:`default_tb_log_name`.
+        :param dataset: attach this dataset first (as :meth:`set_dataset`).
         """
+        if dataset is not None:
+            self.set_dataset(dataset)
         if self.dataset is None:
             raise ValueError(
                 f"{type(self).__name__} learns offline from a dataset: pass dataset=sb3_latent.data.load(...) "
-                "to the constructor or call model.set_dataset(data) before learn()."
+                "to the constructor, call model.set_dataset(data), or use model.learn(..., dataset=data)."
             )
+        if self.env is None:  # e.g. after load() without env
+            self.set_env(self.dataset.make_env())
         train_offline(
-            self, self.dataset, total_timesteps, callback=callback, log_interval=log_interval, tb_log_name=tb_log_name,
+            self, self.dataset, total_timesteps, callback=callback, log_interval=log_interval,
+            tb_log_name=self.default_tb_log_name if tb_log_name is None else tb_log_name,
             reset_num_timesteps=reset_num_timesteps, progress_bar=progress_bar, **train_offline_kwargs,
         )
         return self

@@ -6,7 +6,6 @@ from typing import Any, ClassVar
 
 import torch as th
 import torch.nn.functional as F
-from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
@@ -44,18 +43,14 @@ class BC(OfflineAlgorithm):
     ):
         super().__init__(
             policy,
-            env,  # type: ignore[arg-type]
+            env,
             learning_rate,
-            buffer_size=1,  # the dataset's own buffer replaces it in learn()
-            learning_starts=0,
             batch_size=batch_size,
             policy_kwargs=policy_kwargs,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
             device=device,
             seed=seed,
-            sde_support=False,
-            supported_action_spaces=(spaces.Box,),
         )
         if _init_setup_model:
             self._setup_model()

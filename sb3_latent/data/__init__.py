@@ -1,16 +1,16 @@
 """Data in: Minari datasets -> flat transitions -> SB3 replay buffers."""
 
 from sb3_latent.data.buffer import OfflineReplayBuffer
-from sb3_latent.data.dataset import (
+from sb3_latent.data.dataset import OfflineData
+from sb3_latent.data.errors import DatasetError
+from sb3_latent.data.minari_io import (
     BUNDLED_DATASETS,
     DEFAULT_DATASET,
-    OfflineData,
     dataset_env,
     dataset_score_fn,
     load,
     open_minari,
 )
-from sb3_latent.data.errors import DatasetError
 from sb3_latent.data.normalization import NormalizedFlattenExtractor, ObsNormalizer, normalization_policy_kwargs
 from sb3_latent.data.scores import make_score_fn, normalized_score
 from sb3_latent.data.spaces import flat_observation_space, flatten_batch

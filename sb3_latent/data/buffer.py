@@ -81,7 +81,11 @@ class OfflineReplayBuffer(ReplayBuffer):
         return buffer
 
     def refresh_tensors(self) -> None:
-        """(Re)build the device tensors from the NumPy arrays (call after editing the arrays)."""
+        """(Re)build the device tensors from the NumPy arrays (call after editing the arrays).
+
+        Their keys are the field names of the samples :meth:`sample` returns (a subclass adding a
+        tensor adds a field).
+        """
         n = self.buffer_size
 
         def tensor(array: np.ndarray) -> th.Tensor:
@@ -103,17 +107,14 @@ class OfflineReplayBuffer(ReplayBuffer):
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> ReplayBufferSamples:  # type: ignore[override]
         """Uniformly sample ``batch_size`` transitions; tensors of shape (B, dim) on the device."""
+        return ReplayBufferSamples(**self._sample_tensors(batch_size, env))
+
+    def _sample_tensors(self, batch_size: int, env: VecNormalize | None = None) -> dict[str, th.Tensor]:
+        """Every device tensor (see :meth:`refresh_tensors`) at ``batch_size`` uniform indices, (B, dim) each."""
         if env is not None:
             raise ValueError("Offline data is normalised by the model (see sb3_latent.data.ObsNormalizer), not VecNormalize.")
         idx = th.randint(self.buffer_size, (batch_size,), device=self.device)
-        t = self._tensors
-        return ReplayBufferSamples(
-            observations=t["observations"][idx],
-            actions=t["actions"][idx],
-            next_observations=t["next_observations"][idx],
-            dones=t["dones"][idx],
-            rewards=t["rewards"][idx],
-        )
+        return {name: tensor[idx] for name, tensor in self._tensors.items()}
 
     def __getstate__(self) -> dict:
         # Tensors are views of the arrays (CPU) or copies (GPU); rebuilt on unpickling.

@@ -1,19 +1,17 @@
-"""Minari datasets as flat transition arrays.
+"""Minari datasets as flat transition arrays (opening them by id: :mod:`sb3_latent.data.minari_io`).
 
 A Minari episode of ``T`` steps stores ``T + 1`` observations and ``T`` actions, rewards,
-terminations and truncations. :func:`load` turns every episode into ``T`` transitions
-``(s_t, a_t, r_t, s_{t+1}, terminated_t, truncated_t)`` and concatenates them, with one
-NumPy operation per episode and field (never one per transition).
+terminations and truncations. :meth:`OfflineData.from_minari` turns every episode into ``T``
+transitions ``(s_t, a_t, r_t, s_{t+1}, terminated_t, truncated_t)`` and concatenates them, with
+one NumPy operation per episode and field (never one per transition).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
@@ -21,21 +19,13 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_latent.data.errors import DatasetError
-from sb3_latent.data.scores import make_score_fn, normalized_score
+from sb3_latent.data.scores import normalized_score
 from sb3_latent.data.spaces import flat_observation_space, flatten_batch, flatten_env, scale_action
 
 if TYPE_CHECKING:  # pragma: no cover
     import minari
 
     from sb3_latent.data.buffer import OfflineReplayBuffer
-
-#: Datasets shipped inside the package: id -> folder under ``sb3_latent/datasets``.
-BUNDLED_DATASETS: dict[str, str] = {
-    "sb3-latent/hopper/mixed-v0": "hopper-mixed-v0",
-}
-BUNDLED_DIR = Path(__file__).resolve().parent.parent / "datasets"
-DEFAULT_DATASET = "sb3-latent/hopper/mixed-v0"
-
 
 # ----------------------------------------------------------------------------------------------
 # The dataset
@@ -87,7 +77,7 @@ class OfflineData:
         **metadata: Any,
     ) -> OfflineData:
         """Build and validate a dataset from flat arrays (observations already flattened)."""
-        _check_action_space(action_space)
+        check_action_space(action_space)
         obs_space = flat_observation_space(observation_space)
         n = len(rewards)
         if n == 0:
@@ -119,7 +109,7 @@ class OfflineData:
         """Flatten every episode of a Minari dataset into transitions."""
         obs_space = dataset.observation_space
         action_space = dataset.action_space
-        _check_action_space(action_space, dataset.spec.dataset_id)
+        check_action_space(action_space, dataset.spec.dataset_id)
         fields: dict[str, list[np.ndarray]] = {k: [] for k in ("obs", "next_obs", "act", "rew", "term", "trunc")}
         lengths = []
         storage = dataset.storage
@@ -278,7 +268,7 @@ class OfflineData:
         """
         spec = (self.eval_env_spec if eval_env else None) or self.env_spec
         recorded = functools.partial(gym.make, spec) if spec is not None else None
-        return _env_for_data(recorded, env_id, self.observation_space, self.action_space, self.dataset_id, **kwargs)
+        return env_for_data(recorded, env_id, self.observation_space, self.action_space, self.dataset_id, **kwargs)
 
     def normalization_policy_kwargs(self, **policy_kwargs: Any) -> dict[str, Any]:
         """SB3 ``policy_kwargs`` whose features extractor z-scores observations with this data's stats."""
@@ -302,7 +292,8 @@ class OfflineData:
         return OfflineReplayBuffer.from_data(self, device=device, actions=actions, action_space=action_space)
 
 
-def _check_action_space(action_space: spaces.Space, dataset_id: str | None = None) -> None:
+def check_action_space(action_space: spaces.Space, dataset_id: str | None = None) -> None:
+    """Raise :class:`DatasetError` unless ``action_space`` is a Box with finite bounds."""
     if not isinstance(action_space, spaces.Box):
         raise DatasetError(
             f"{dataset_id or 'The dataset'} has action space {action_space}; PLAS and DQS need continuous "
@@ -348,7 +339,7 @@ def _check_spaces(
         )
 
 
-def _env_for_data(
+def env_for_data(
     recorded: Callable[..., gym.Env] | None,
     env_id: str | None,
     data_observation_space: spaces.Box,
@@ -373,88 +364,3 @@ def _env_for_data(
         env.close()
         raise
     return env
-
-
-# ----------------------------------------------------------------------------------------------
-# Loading by id
-# ----------------------------------------------------------------------------------------------
-def _datasets_root() -> Path:
-    from minari.storage.datasets_root_dir import get_dataset_path
-
-    return Path(get_dataset_path())
-
-
-def _open_minari(dataset_id: str, download: bool) -> minari.MinariDataset:
-    import minari
-    from minari.dataset.minari_dataset import parse_dataset_id
-
-    try:
-        parse_dataset_id(dataset_id)
-    except (TypeError, ValueError) as exc:  # minari 0.5.4 raises a bare TypeError without "-vN"
-        raise DatasetError(
-            f"{dataset_id!r} is not a Minari dataset id: ids look like 'namespace/name-v0' and must end "
-            "with a version, e.g. 'mujoco/hopper/medium-v0'."
-        ) from exc
-
-    local = _datasets_root() / dataset_id / "data"
-    if local.exists():
-        return minari.load_dataset(dataset_id)
-    if dataset_id in BUNDLED_DATASETS:
-        return minari.MinariDataset(BUNDLED_DIR / BUNDLED_DATASETS[dataset_id] / "data")
-    if download:
-        try:
-            minari.download_dataset(dataset_id)
-        except ImportError as exc:
-            raise ImportError(
-                f"Downloading {dataset_id} needs Minari's remote backend: pip install 'minari[hf]' "
-                "(or pip install 'sb3-latent[download]')."
-            ) from exc
-        return minari.load_dataset(dataset_id)
-    raise FileNotFoundError(
-        f"Dataset {dataset_id!r} is not in the local Minari folder {local.parent.parent} "
-        f"(MINARI_DATASETS_PATH={os.environ.get('MINARI_DATASETS_PATH', 'unset, default ~/.minari/datasets')}) "
-        f"nor bundled with sb3-latent ({', '.join(BUNDLED_DATASETS)}). Download it with "
-        f"sb3_latent.data.load({dataset_id!r}, download=True) or `minari download {dataset_id}` "
-        "(needs pip install 'minari[hf]'), or record one with `sb3-latent collect`."
-    )
-
-
-def load(dataset_id: str = DEFAULT_DATASET, download: bool = False) -> OfflineData:
-    """Load a Minari dataset by id as :class:`OfflineData`.
-
-    Looks in the local Minari folder (``MINARI_DATASETS_PATH``), then in the datasets bundled
-    with sb3-latent; with ``download=True`` fetches a missing one from Minari's remote server.
-    """
-    return OfflineData.from_minari(_open_minari(dataset_id, download))
-
-
-def open_minari(dataset_id: str, download: bool = False) -> minari.MinariDataset:
-    """The underlying :class:`minari.MinariDataset` (for its metadata or episode iterators)."""
-    return _open_minari(dataset_id, download)
-
-
-def dataset_env(dataset_id: str, env_id: str | None = None, eval_env: bool = True, **env_kwargs: Any) -> gym.Env:
-    """The env of a dataset, built without reading its episodes; Dict observations flattened.
-
-    The dataset's evaluation env (``eval_env=True``, falling back to its recording env) or its
-    recording env, through Minari's ``recover_environment``; or ``gym.make(env_id, **env_kwargs)``
-    when ``env_id`` is given. Its observations are flattened exactly as :func:`load` flattens the
-    dataset's, so a policy trained on the data acts in it unchanged.
-
-    :raises DatasetError: when the dataset records no env and no ``env_id`` is given, or when the
-        env's spaces do not match the dataset's.
-    """
-    dataset = _open_minari(dataset_id, download=False)
-    _check_action_space(dataset.action_space, dataset_id)
-    has_env = dataset.env_spec is not None or (eval_env and getattr(dataset, "_eval_env_spec", None) is not None)
-    recorded = functools.partial(dataset.recover_environment, eval_env=eval_env) if has_env else None
-    return _env_for_data(
-        recorded, env_id, flat_observation_space(dataset.observation_space), dataset.action_space, dataset_id, **env_kwargs
-    )
-
-
-def dataset_score_fn(dataset_id: str) -> Callable[[float | np.ndarray], np.ndarray] | None:
-    """Raw env returns -> normalized scores with the dataset's reference scores (read from its
-    metadata, not its episodes), or None when it records none. See :func:`normalized_score`."""
-    meta = _open_minari(dataset_id, download=False).storage.metadata
-    return make_score_fn(meta.get("ref_min_score"), meta.get("ref_max_score"))

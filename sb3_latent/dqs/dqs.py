@@ -1,63 +1,28 @@
-"""DQS: Diffusion-Q Synergy, with Diffusion-QL and Diffusion-BC as presets of the same update."""
+"""DQS: Diffusion-Q Synergy, the algorithm and its update (the presets are in :mod:`sb3_latent.dqs.presets`)."""
 
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
-from stable_baselines3.common.utils import FloatSchedule
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from torch import nn
-from typing_extensions import Self
 
 from sb3_latent.data import OfflineData
 from sb3_latent.dqs.policies import DiffusionPolicy, MlpPolicy
+from sb3_latent.dqs.utils import CosineSchedule, CriticDivergenceError, check_critic, make_lr_schedule
 from sb3_latent.models.diffusion import GaussianDiffusion, NoisePredictor
 from sb3_latent.offline import OfflineAlgorithm
 
-SelfDQS = TypeVar("SelfDQS", bound="DQS")
+# CosineSchedule and CriticDivergenceError lived here: models saved before the split pickle the
+# schedule as sb3_latent.dqs.dqs.CosineSchedule, so the names stay importable from this module.
+__all__ = ["DQS", "CosineSchedule", "CriticDivergenceError"]
 
 Q_GUIDANCES = ("late", "late_as_published", "full", "none")
 TARGET_UPDATES = ("polyak", "as_published")
-
-
-class CriticDivergenceError(RuntimeError):
-    """The critic diverged: its loss or Q values are not finite, or |Q| exceeds ``q_divergence_bound``.
-
-    Raised from ``train()`` before the diverged weights reach any checkpoint or callback, so the
-    last checkpoint saved is the last good one.
-    """
-
-
-class CosineSchedule:
-    """SB3 learning-rate schedule ``lr(p) = lr0 * (1 + cos(pi * (1 - p))) / 2`` of progress remaining p.
-
-    At gradient step k of K this is ``torch.optim.lr_scheduler.CosineAnnealingLR(T_max=K)`` after k
-    steps: lr0 at the start, 0 at the end. A class, not a lambda, so it pickles with the model.
-    """
-
-    def __init__(self, initial_value: float):
-        self.initial_value = float(initial_value)
-
-    def __call__(self, progress_remaining: float) -> float:
-        return self.initial_value * 0.5 * (1.0 + math.cos(math.pi * (1.0 - progress_remaining)))
-
-    def __repr__(self) -> str:
-        return f"CosineSchedule({self.initial_value})"
-
-
-def _make_schedule(value: float | Schedule, lr_decay: str | None) -> Schedule:
-    if callable(value):
-        return value  # a user schedule is used as given
-    if lr_decay == "cosine":
-        return CosineSchedule(value)
-    if lr_decay is None:
-        return FloatSchedule(value)
-    raise ValueError(f"lr_decay must be 'cosine' or None, got {lr_decay!r}")
 
 
 class DQS(OfflineAlgorithm):
@@ -67,8 +32,8 @@ class DQS(OfflineAlgorithm):
     via Denoised Action Spaces", Applied Sciences 15(18) 10141, 2025,
     https://doi.org/10.3390/app151810141 (code: AOLIGOOD/Diffusion_Q_Synergy). It builds on
     Diffusion-QL (Wang, Hunt, Zhou, ICLR 2023, https://arxiv.org/abs/2208.06193), which the
-    ``q_guidance="full"`` setting reproduces (preset :class:`DiffusionQL`); ``"none"`` is
-    Diffusion-BC (preset :class:`DiffusionBC`).
+    ``q_guidance="full"`` setting reproduces (preset :class:`~sb3_latent.dqs.DiffusionQL`); ``"none"`` is
+    Diffusion-BC (preset :class:`~sb3_latent.dqs.DiffusionBC`).
 
     One gradient step (:meth:`train`), in the paper's order:
 
@@ -139,10 +104,8 @@ class DQS(OfflineAlgorithm):
     :param _init_setup_model: Build the networks at construction (SB3's load passes False).
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
-        "DiffusionPolicy": DiffusionPolicy,
-        "MlpPolicy": MlpPolicy,
-    }
+    default_tb_log_name: ClassVar[str] = "DQS"
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"DiffusionPolicy": DiffusionPolicy, "MlpPolicy": MlpPolicy}
     policy: DiffusionPolicy
     actor: NoisePredictor
     ema_actor: NoisePredictor
@@ -197,22 +160,16 @@ class DQS(OfflineAlgorithm):
             env = dataset.make_env()
         super().__init__(
             policy,
-            env,  # type: ignore[arg-type]
+            env,
             learning_rate,
-            buffer_size=1,  # never allocated: the data comes in through set_dataset()/learn()
-            learning_starts=0,
             batch_size=batch_size,
             tau=tau,
             gamma=gamma,
-            train_freq=1,
-            gradient_steps=1,
             policy_kwargs=policy_kwargs,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
             device=device,
             seed=seed,
-            sde_support=False,
-            supported_action_spaces=(spaces.Box,),
             support_multi_env=True,
         )
         if q_guidance not in Q_GUIDANCES:
@@ -263,9 +220,9 @@ class DQS(OfflineAlgorithm):
 
     # -- setup ----------------------------------------------------------------------------------
     def _setup_lr_schedule(self) -> None:
-        self.lr_schedule = _make_schedule(self.learning_rate, self.lr_decay)
+        self.lr_schedule = make_lr_schedule(self.learning_rate, self.lr_decay)
         critic_lr = self.learning_rate if self.critic_learning_rate is None else self.critic_learning_rate
-        self.critic_lr_schedule = _make_schedule(critic_lr, self.lr_decay)
+        self.critic_lr_schedule = make_lr_schedule(critic_lr, self.lr_decay)
 
     def _setup_model(self) -> None:
         # Not OffPolicyAlgorithm._setup_model: it allocates a replay buffer; ours is the dataset's.
@@ -284,9 +241,7 @@ class DQS(OfflineAlgorithm):
         n_steps = self.policy.n_diffusion_steps
         self.late_level = min(int(self.late_fraction * n_steps), n_steps - 1)
         if self.q_guidance == "late_as_published" and self.late_level < 1:
-            raise ValueError(
-                "q_guidance='late_as_published' needs int(late_fraction * n_diffusion_steps) >= 1"
-            )
+            raise ValueError("q_guidance='late_as_published' needs int(late_fraction * n_diffusion_steps) >= 1")
         self.train_critic = self.q_guidance != "none" or self.policy.n_action_candidates > 1
 
     def _create_aliases(self) -> None:
@@ -340,6 +295,7 @@ class DQS(OfflineAlgorithm):
                 group["lr"] = lr
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """``gradient_steps`` updates 1-6 of the class docstring, each on ``batch_size`` sampled transitions."""
         if not self.data_stats_set_ and (self.normalize_observations or self.reward_scale == "auto"):
             raise RuntimeError(
                 "DQS needs the dataset's observation statistics and reward scale: pass dataset= to the "
@@ -431,128 +387,12 @@ class DQS(OfflineAlgorithm):
             self.logger.record("train/max_abs_q", max_q)
         self.logger.record("train/learning_rate", self.actor.optimizer.param_groups[0]["lr"])
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        if self.train_critic and not (
-            math.isfinite(means[1]) and math.isfinite(max_q) and max_q <= self.q_bound_
-        ):
-            raise CriticDivergenceError(
-                f"Critic diverged by gradient step {self._n_updates}: mean critic loss {means[1]:.4g}, "
-                f"max |Q| {max_q:.4g} (bound {self.q_bound_:.4g}). The weights in memory are not usable; "
-                "the last checkpoint is the last good model. Lower eta or the learning rate, enable "
-                "grad_norm clipping, or check the reward scale."
-            )
+        if self.train_critic:
+            check_critic(means[1], max_q, self.q_bound_, self._n_updates)
 
-    # -- learning, saving ---------------------------------------------------------------------------
-    def learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 1000,
-        tb_log_name: str = "DQS",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-        eval_env: GymEnv | None = None,
-        eval_freq: int = 10_000,
-        n_eval_episodes: int = 10,
-        dataset: OfflineData | None = None,
-        **train_kwargs: Any,
-    ) -> Self:
-        """Train for ``total_timesteps`` gradient steps on the dataset (the env is never stepped).
-
-        Runs :func:`sb3_latent.offline.train_offline` (callbacks, logger, progress bar, evaluation,
-        checkpoints as there; ``log_interval`` counts gradient steps). Extra keyword arguments go
-        to it (e.g. ``checkpoint_dir``).
-        """
-        if dataset is not None:
-            self.set_dataset(dataset)
-        if self.dataset is None:
-            raise ValueError(
-                "No dataset: pass DQS(..., dataset=data), model.set_dataset(data) or learn(dataset=data)."
-            )
-        if self.env is None:  # e.g. after load() without env
-            self.set_env(self.dataset.make_env())
-        super().learn(
-            total_timesteps,
-            callback=callback,  # type: ignore[arg-type]
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-            eval_env=eval_env,
-            eval_freq=eval_freq,
-            n_eval_episodes=n_eval_episodes,
-            **train_kwargs,
-        )
-        return self
-
+    # -- saving -----------------------------------------------------------------------------------
     def _excluded_save_params(self) -> list[str]:
-        return [
-            *super()._excluded_save_params(),
-            "actor",
-            "ema_actor",
-            "critic",
-            "critic_target",
-            "diffusion",
-        ]
+        return [*super()._excluded_save_params(), "actor", "ema_actor", "critic", "critic_target", "diffusion"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "actor.optimizer", "critic.optimizer"], []
-
-
-class DiffusionQL(DQS):
-    """Diffusion-QL (Wang, Hunt, Zhou, ICLR 2023, https://arxiv.org/abs/2208.06193) as a :class:`DQS` preset.
-
-    Differs from DQS's defaults in: ``q_guidance="full"`` (backprop through the whole chain
-    from noise), ``schedule="vp"``, plain Mish critics (``critic_layer_norm=False``), Polyak
-    targets, Adam for the denoiser (``weight_decay=0``), initial acting noise 1. Every
-    :class:`DQS` argument can still be passed.
-    """
-
-    def __init__(
-        self,
-        policy: str | type[DiffusionPolicy] = "DiffusionPolicy",
-        env: GymEnv | str | None = None,
-        dataset: OfflineData | None = None,
-        *,
-        q_guidance: str = "full",
-        schedule: str = "vp",
-        critic_layer_norm: bool = False,
-        target_update: str | None = "polyak",
-        weight_decay: float = 0.0,
-        action_noise_scale: float = 1.0,
-        **kwargs: Any,
-    ):
-        super().__init__(
-            policy,
-            env,
-            dataset,
-            q_guidance=q_guidance,
-            schedule=schedule,
-            critic_layer_norm=critic_layer_norm,
-            target_update=target_update,
-            weight_decay=weight_decay,
-            action_noise_scale=action_noise_scale,
-            **kwargs,
-        )
-
-
-class DiffusionBC(DQS):
-    """Diffusion-BC (DQS Table 3 ablation, eta = 0) as a :class:`DQS` preset: only the noise-prediction loss.
-
-    ``q_guidance="none"`` and one action per observation (``n_action_candidates=1``), so no critic
-    is trained. With ``n_action_candidates > 1`` the critics are trained (on the behaviour
-    policy's samples) and pick among the candidates.
-    """
-
-    def __init__(
-        self,
-        policy: str | type[DiffusionPolicy] = "DiffusionPolicy",
-        env: GymEnv | str | None = None,
-        dataset: OfflineData | None = None,
-        *,
-        q_guidance: str = "none",
-        n_action_candidates: int = 1,
-        **kwargs: Any,
-    ):
-        super().__init__(
-            policy, env, dataset, q_guidance=q_guidance, n_action_candidates=n_action_candidates, **kwargs
-        )

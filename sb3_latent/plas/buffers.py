@@ -57,17 +57,5 @@ class LatentReplayBuffer(OfflineReplayBuffer):
             )
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> LatentReplayBufferSamples:  # type: ignore[override]
-        if env is not None:
-            raise ValueError(
-                "Offline data is normalised by the model (see sb3_latent.data.ObsNormalizer), not VecNormalize."
-            )
-        idx = th.randint(self.buffer_size, (batch_size,), device=self.device)
-        t = self._tensors
-        return LatentReplayBufferSamples(
-            observations=t["observations"][idx],
-            actions=t["actions"][idx],
-            next_observations=t["next_observations"][idx],
-            dones=t["dones"][idx],
-            rewards=t["rewards"][idx],
-            env_actions=t["env_actions"][idx],
-        )
+        """Uniformly sample ``batch_size`` transitions, ``env_actions`` too; tensors of shape (B, dim) on the device."""
+        return LatentReplayBufferSamples(**self._sample_tensors(batch_size, env))
