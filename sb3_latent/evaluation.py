@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -13,6 +14,8 @@ from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from sb3_latent.atomic import atomic_write, save_model
 
 #: maps raw env returns to normalized scores, e.g. ``OfflineData.normalized_score``
 ScoreFn = Callable[[np.ndarray], np.ndarray]
@@ -108,15 +111,37 @@ def rollouts(
     return _result(returns, lengths, score_fn)
 
 
-class OfflineEvalCallback(EvalCallback):
-    """SB3's :class:`EvalCallback` that also logs the normalized score.
+def episode_success(info: dict[str, Any], reached: bool = False) -> bool | None:
+    """Whether a finished episode succeeded, from its last step's ``info``; None when the env says nothing.
 
-    The evaluation is SB3's own ``EvalCallback._on_step``, so everything it logs and saves stays
-    (``eval/mean_reward``, ``eval/success_rate``, ``evaluations.npz`` with ``successes``,
-    ``best_model.zip``, ``callback_on_new_best``, ``callback_after_eval``). Added: the
-    normalized score of each evaluation (``eval/normalized_score``, ``eval/best_normalized_score``
-    and ``normalized_scores`` in ``evaluations.npz``) when ``score_fn`` is given, and
-    :meth:`restore` to continue the curve of a resumed run. Timesteps are gradient steps.
+    SB3's ``is_success`` (HER, most goal envs); Minari's mazes' ``success`` (``reached``: the goal
+    was reached at some step, since the mazes by default keep going after reaching it);
+    FrankaKitchen's ``tasks_to_complete`` (every task of the episode done).
+    """
+    if "is_success" in info:
+        return bool(info["is_success"])
+    if "success" in info:
+        return bool(reached or info["success"])
+    if "tasks_to_complete" in info:
+        return len(info["tasks_to_complete"]) == 0
+    return None
+
+
+class OfflineEvalCallback(EvalCallback):
+    """SB3's :class:`EvalCallback` that also logs the normalized score and every env's success signal.
+
+    The evaluation is SB3's own ``EvalCallback._on_step``, so everything it logs stays
+    (``eval/mean_reward``, ``eval/success_rate``, ``callback_on_new_best``,
+    ``callback_after_eval``). Added:
+
+    - the normalized score of each evaluation (``eval/normalized_score``,
+      ``eval/best_normalized_score``, ``normalized_scores`` in ``evaluations.npz``) when
+      ``score_fn`` is given;
+    - success from the mazes' ``success`` and Kitchen's ``tasks_to_complete`` besides SB3's
+      ``is_success`` (:func:`episode_success`): ``eval/success_rate`` and ``successes``;
+    - crash-safe files: ``evaluations.npz`` and ``best_model.zip`` are written to a temporary
+      name and renamed, so a killed run never leaves half a file;
+    - :meth:`restore` to continue the curve of a resumed run. Timesteps are gradient steps.
     """
 
     def __init__(self, eval_env: gym.Env | VecEnv, score_fn: ScoreFn | None = None, **kwargs: Any):
@@ -125,40 +150,65 @@ class OfflineEvalCallback(EvalCallback):
         self.evaluations_normalized: list[list[float]] = []
         self.last_normalized_score: float | None = None
         self.best_normalized_score = -np.inf
-        self._episode_returns: list[float] = []
+        self.last_success_rate: float | None = None
         self.last_eval_timestep: int | None = None
+        self._episode_returns: list[float] = []
+        self._reached: dict[int, bool] = {}
+        # SB3 writes these non-atomically: it gets a scratch name, we rename; the best model we save ourselves
+        self.evaluations_path = None if self.log_path is None else f"{self.log_path}.npz"
+        if self.log_path is not None:
+            self.log_path = os.path.join(os.path.dirname(self.log_path), ".evaluations.scratch")
+        self.best_model_path = (
+            None if self.best_model_save_path is None else os.path.join(self.best_model_save_path, "best_model.zip")
+        )
+        self.best_model_save_path = None
 
     def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
         # Called by evaluate_policy for each counted step, before it stores a finished episode's
         # return: the same return it stores, so the score is recorded before SB3 dumps the logger.
-        super()._log_success_callback(locals_, globals_)
+        info, i = locals_["info"], locals_["i"]
         if not locals_["done"]:
+            self._reached[i] = self._reached.get(i, False) or bool(info.get("success", False))
             return
-        info = locals_["info"]
-        ret = info["episode"]["r"] if "episode" in info else locals_["current_rewards"][locals_["i"]]
+        success = episode_success(info, self._reached.pop(i, False))
+        if success is not None:
+            self._is_success_buffer.append(success)
+        ret = info["episode"]["r"] if "episode" in info else locals_["current_rewards"][i]
         self._episode_returns.append(float(ret))
         if len(self._episode_returns) == self.n_eval_episodes:
-            returns = np.asarray(self._episode_returns, dtype=np.float64)
-            self.logger.record("eval/std_reward", float(np.std(returns)))
-            if self.score_fn is not None:
-                scores = np.asarray(self.score_fn(returns), dtype=np.float64)
-                self.last_normalized_score = float(np.mean(scores))
-                self.best_normalized_score = max(self.best_normalized_score, self.last_normalized_score)
-                self.evaluations_normalized.append(scores.tolist())
-                self.logger.record("eval/normalized_score", self.last_normalized_score)
-                self.logger.record("eval/best_normalized_score", self.best_normalized_score)
-                if self.verbose >= 1:
-                    print(f"Normalized score: {self.last_normalized_score:.1f} +/- {np.std(scores):.1f}")
+            self._record_episodes(np.asarray(self._episode_returns, dtype=np.float64))
+
+    def _record_episodes(self, returns: np.ndarray) -> None:
+        self.logger.record("eval/std_reward", float(np.std(returns)))
+        if self.score_fn is not None:
+            scores = np.asarray(self.score_fn(returns), dtype=np.float64)
+            self.last_normalized_score = float(np.mean(scores))
+            self.best_normalized_score = max(self.best_normalized_score, self.last_normalized_score)
+            self.evaluations_normalized.append(scores.tolist())
+            self.logger.record("eval/normalized_score", self.last_normalized_score)
+            self.logger.record("eval/best_normalized_score", self.best_normalized_score)
+            if self.verbose >= 1:
+                print(f"Normalized score: {self.last_normalized_score:.1f} +/- {np.std(scores):.1f}")
 
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
             return super()._on_step()
-        self._episode_returns = []
+        self._episode_returns, self._reached = [], {}
+        best = self.best_mean_reward
         continue_training = super()._on_step()
         self.last_eval_timestep = self.num_timesteps
-        if self.log_path is not None and self.evaluations_normalized:
-            self._save()
+        self.last_success_rate = float(np.mean(self._is_success_buffer)) if self._is_success_buffer else None
+        if self.evaluations_path is not None:
+            atomic_write(self.evaluations_path, self._write_npz)
+        if self.best_model_path is not None and self.best_mean_reward > best:
+            save_model(self.model, self.best_model_path)
         return continue_training
+
+    def best_step(self) -> int | None:
+        """The step of the evaluation with the highest mean return so far (None before the first)."""
+        if not self.evaluations_results:
+            return None
+        return int(self.evaluations_timesteps[int(np.argmax([np.mean(r) for r in self.evaluations_results]))])
 
     def evaluate_now(self) -> bool:
         """Evaluate at the current step unless the last evaluation was there (a run's final evaluation)."""
@@ -171,25 +221,27 @@ class OfflineEvalCallback(EvalCallback):
         finally:
             self.eval_freq = freq
 
-    def _save(self) -> None:
+    def _write_npz(self, file: Any) -> None:
         extra: dict[str, Any] = {}
         if self.evaluations_successes:
             extra["successes"] = self.evaluations_successes
         if self.evaluations_normalized:
             extra["normalized_scores"] = self.evaluations_normalized
         np.savez(
-            self.log_path,
+            file,
             timesteps=self.evaluations_timesteps,
             results=self.evaluations_results,
             ep_lengths=self.evaluations_length,
             **extra,
         )
+        if self.log_path is not None:  # SB3's own scratch copy is not needed any more
+            Path(f"{self.log_path}.npz").unlink(missing_ok=True)
 
     def restore(self, until_step: int) -> None:
         """Reload ``evaluations.npz`` rows up to ``until_step`` (a resumed run's checkpoint), best scores included."""
-        if self.log_path is None or not os.path.isfile(f"{self.log_path}.npz"):
+        if self.evaluations_path is None or not os.path.isfile(self.evaluations_path):
             return
-        with np.load(f"{self.log_path}.npz") as saved:
+        with np.load(self.evaluations_path) as saved:
             keep = np.asarray(saved["timesteps"]) <= until_step
             self.evaluations_timesteps = np.asarray(saved["timesteps"])[keep].tolist()
             self.evaluations_results = np.asarray(saved["results"])[keep].tolist()

@@ -10,7 +10,6 @@ So "timesteps" are gradient steps everywhere: in ``EvalCallback``'s ``eval_freq`
 from __future__ import annotations
 
 import math
-import re
 import sys
 import time
 from pathlib import Path
@@ -20,17 +19,23 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 from typing_extensions import Self
 
+from sb3_latent.atomic import save_model
+from sb3_latent.checkpoints import (
+    CHECKPOINT_PREFIX,
+    AtomicCheckpointCallback,
+    DeferredInterrupt,
+    checkpoint_path,
+    latest_checkpoint,
+)
 from sb3_latent.data import DatasetError, OfflineData
 from sb3_latent.evaluation import OfflineEvalCallback, find_callbacks
-
-CHECKPOINT_PREFIX = "rl_model"
 
 
 def _spaces_match(a: spaces.Space, b: spaces.Space) -> bool:
@@ -74,7 +79,7 @@ def train_offline(
     callback: BaseCallback | list[BaseCallback] | None = None,
     progress_bar: bool = True,
     log_interval: int = 1_000,
-    chunk_size: int = 1_000,
+    chunk_size: int = 100,
     checkpoint_dir: str | Path | None = None,
     checkpoint_freq: int | None = None,
     best_model_save_path: str | Path | None = None,
@@ -83,6 +88,7 @@ def train_offline(
     reset_num_timesteps: bool = True,
     tb_log_name: str = "run",
     final_evaluation: bool = False,
+    keep_checkpoints: int | None = None,
 ) -> OffPolicyAlgorithm:
     """Train ``model`` for ``n_gradient_steps`` gradient steps on ``data`` without stepping any env.
 
@@ -95,6 +101,8 @@ def train_offline(
         ``eval/normalized_score``.
     :param chunk_size: gradient steps per call of ``model.train()``; shrunk to divide every
         callback frequency it finds (eval, checkpoint, logging) so each fires on the exact step.
+        Ctrl-C is honoured between chunks (a second Ctrl-C stops at once, without a new
+        checkpoint), so the Ctrl-C checkpoint's label is the number of updates its weights had.
     :param eval_log_path: folder for ``evaluations.npz`` (as EvalCallback's ``log_path``).
     :param checkpoint_dir: if given, a checkpoint every ``checkpoint_freq`` steps (default
         ``eval_freq``, or 10,000 when that is 0) and one more on Ctrl-C; resume with
@@ -102,6 +110,8 @@ def train_offline(
     :param reset_num_timesteps: False continues the step count (resuming); then
         ``n_gradient_steps`` is the number of further steps, and the evaluations already in
         ``eval_log_path`` up to the checkpoint's step are kept (the curve goes on).
+    :param keep_checkpoints: keep only the newest K checkpoints, plus the one at the best
+        evaluation's step (None: keep all).
     :param final_evaluation: evaluate once more at the last step unless an evaluation fell there
         (``eval_freq=0`` with this: only the final evaluation).
     :return: the trained model. ``model.offline_stats`` holds the measured gradient steps/s.
@@ -144,8 +154,11 @@ def train_offline(
         own.append(eval_callback)
     if checkpoint_dir is not None:
         own.append(
-            CheckpointCallback(checkpoint_freq or eval_freq or 10_000, str(checkpoint_dir), CHECKPOINT_PREFIX)
-        )
+            AtomicCheckpointCallback(
+                checkpoint_freq or eval_freq or 10_000, str(checkpoint_dir), CHECKPOINT_PREFIX,
+                keep=keep_checkpoints, best_step=None if eval_callback is None else eval_callback.best_step,
+            )
+        )  # fmt: skip
     chained = CallbackList(callbacks + own)
 
     total_timesteps, chained_cb = model._setup_learn(
@@ -157,30 +170,39 @@ def train_offline(
         cb.n_calls = model.num_timesteps
 
     start_step, train_s, t0 = model.num_timesteps, 0.0, time.perf_counter()
+    interrupt = DeferredInterrupt()
+    updates: int | None = model.num_timesteps  # updates the weights have had (None: unknown, inside train())
     try:
-        continue_training = True
-        while continue_training and model.num_timesteps < total_timesteps:
-            # realign to chunk boundaries after a resume, so events land on their step labels
-            k = min(chunk - model.num_timesteps % chunk, total_timesteps - model.num_timesteps)
-            model._update_current_progress_remaining(model.num_timesteps, total_timesteps)
-            tick = time.perf_counter()
-            model.train(gradient_steps=k, batch_size=model.batch_size)
-            train_s += time.perf_counter() - tick
-            for _ in range(k):
-                model.num_timesteps += 1
-                if not chained_cb.on_step():
-                    continue_training = False
-                    break
-            if log_interval > 0 and model.num_timesteps % log_interval == 0:
-                _record_time(model, model.num_timesteps - start_step, train_s, time.perf_counter() - t0)
-                model.logger.dump(step=model.num_timesteps)
-        if final_evaluation and eval_callback is not None:
-            eval_callback.evaluate_now()
+        with interrupt:
+            continue_training = True
+            while continue_training and model.num_timesteps < total_timesteps:
+                # realign to chunk boundaries after a resume, so events land on their step labels
+                k = min(chunk - model.num_timesteps % chunk, total_timesteps - model.num_timesteps)
+                chunk_end = model.num_timesteps + k
+                model._update_current_progress_remaining(model.num_timesteps, total_timesteps)
+                updates, tick = None, time.perf_counter()
+                model.train(gradient_steps=k, batch_size=model.batch_size)
+                updates, train_s = chunk_end, train_s + time.perf_counter() - tick
+                for _ in range(k):
+                    model.num_timesteps += 1
+                    if not chained_cb.on_step():
+                        continue_training = False
+                        break
+                model.num_timesteps = chunk_end  # also when a callback stopped mid-chunk: k updates were made
+                if log_interval > 0 and model.num_timesteps % log_interval == 0:
+                    _record_time(model, model.num_timesteps - start_step, train_s, time.perf_counter() - t0)
+                    model.logger.dump(step=model.num_timesteps)
+                if interrupt.pending:
+                    raise KeyboardInterrupt
+            if final_evaluation and eval_callback is not None:
+                eval_callback.evaluate_now()
     except KeyboardInterrupt:
-        if checkpoint_dir is not None:
-            path = Path(checkpoint_dir) / f"{CHECKPOINT_PREFIX}_{model.num_timesteps}_steps"
-            model.save(path)
-            print(f"\nInterrupted at gradient step {model.num_timesteps}; checkpoint saved to {path}.zip", file=sys.stderr)
+        if checkpoint_dir is not None and updates == model.num_timesteps:
+            path = save_model(model, checkpoint_path(checkpoint_dir, model.num_timesteps))
+            print(f"\nInterrupted at gradient step {model.num_timesteps}; checkpoint saved to {path}", file=sys.stderr)
+        elif checkpoint_dir is not None:
+            print(f"\nInterrupted inside a chunk of gradient steps: no new checkpoint; the last one in {checkpoint_dir} "
+                  "is where a resume starts.", file=sys.stderr)  # fmt: skip
         raise
     finally:
         steps = model.num_timesteps - start_step
@@ -205,13 +227,6 @@ def _record_time(model: OffPolicyAlgorithm, steps: int, train_s: float, wall_s: 
     model.logger.record("time/time_elapsed", int(wall_s), exclude="tensorboard")
     if train_s > 0:
         model.logger.record("time/gradient_steps_per_s", steps / train_s)
-
-
-def latest_checkpoint(checkpoint_dir: str | Path) -> Path | None:
-    """The checkpoint with the most gradient steps in ``checkpoint_dir`` (CheckpointCallback's names)."""
-    pattern = re.compile(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")
-    found = [(int(m.group(1)), p) for p in Path(checkpoint_dir).glob("*.zip") if (m := pattern.search(p.name))]
-    return max(found)[1] if found else None
 
 
 def resume_offline(

@@ -69,6 +69,8 @@ def test_train_flags_are_the_issue_contract():
         "--tensorboard-log",
         "--no-progress",
         "--resume",
+        "--exp-id",
+        "--keep-checkpoints",
     }
     enjoy = {s for a in _subparsers()["enjoy"]._actions for s in a.option_strings}
     assert enjoy == {

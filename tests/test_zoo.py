@@ -6,6 +6,8 @@ import contextlib
 import csv
 import functools
 import json
+import os
+import signal
 import tempfile
 from pathlib import Path
 
@@ -16,6 +18,7 @@ import torch as th
 import yaml
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.utils import LinearSchedule
 from torch import nn
 
@@ -588,7 +591,7 @@ def test_callback_key_uses_rl_zoo_syntax(pendulum_id, tmp_path):
 # Resume
 # ----------------------------------------------------------------------------------------------
 class Interrupt(BaseCallback):
-    """Ctrl-C at gradient step ``at``."""
+    """A real Ctrl-C (SIGINT to this process) at gradient step ``at``."""
 
     def __init__(self, at: int):
         super().__init__()
@@ -596,7 +599,7 @@ class Interrupt(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.num_timesteps == self.at:
-            raise KeyboardInterrupt
+            os.kill(os.getpid(), signal.SIGINT)
         return True
 
 
@@ -607,7 +610,10 @@ def test_resume_after_ctrl_c_continues_the_step_count(algo, pendulum_id, tmp_pat
     with pytest.raises(KeyboardInterrupt):
         _train(tmp_path, algo, pendulum_id, n=40)
     run = tmp_path / algo / "test-pendulum-random-v0_1"
-    assert (run / "checkpoints" / "rl_model_25_steps.zip").is_file()  # saved on Ctrl-C
+    # Ctrl-C at 25 is honoured at the end of its chunk (21..30): the checkpoint's label is its updates
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["rl_model_10_steps.zip", "rl_model_20_steps.zip", "rl_model_30_steps.zip"]
+    saved, _, _ = load_from_zip_file(run / "checkpoints" / "rl_model_30_steps.zip", device="cpu", print_system_info=False)
+    assert saved["num_timesteps"] == 30 and saved["_n_updates"] == 30
     assert not (run / "summary.json").exists()
 
     monkeypatch.setattr(training, "_extra_callbacks", real)
@@ -620,7 +626,7 @@ def test_resume_after_ctrl_c_continues_the_step_count(algo, pendulum_id, tmp_pat
         verbose=0,
         resume=True,  # eval_freq 10 and eval_episodes 1 come from the run's args.yml
     )
-    assert summary["run_dir"] == str(run) and summary["resumed_from"] == 25 and summary["n_timesteps"] == 40
+    assert summary["run_dir"] == str(run) and summary["resumed_from"] == 30 and summary["n_timesteps"] == 40
     with np.load(run / "evaluations.npz") as ev:
         assert ev["timesteps"].tolist() == [10, 20, 30, 40] and ev["results"].shape == (4, 1)
     with open(run / "progress.csv") as f:
@@ -646,7 +652,7 @@ def test_resume_errors(pendulum_id, tmp_path):
     ):
         _train(tmp_path, "bc", pendulum_id, resume=True, hyperparams={"batch_size": 8})
     # the same command line again, plus --resume, continues
-    assert _train(tmp_path, "bc", pendulum_id, resume=True)["resumed_from"] == 5
+    assert _train(tmp_path, "bc", pendulum_id, resume=True)["resumed_from"] == 10  # Ctrl-C at 5, honoured at its chunk's end
 
 
 def test_a_failed_build_leaves_no_run_folder(pendulum_id, tmp_path):

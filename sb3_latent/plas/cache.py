@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from filelock import FileLock
 
+from sb3_latent.atomic import atomic_path, atomic_write_text
 from sb3_latent.data import OfflineData
 from sb3_latent.plas.agent import CVAE_FILE
 
@@ -108,16 +109,15 @@ def cached_cvae(
         cvae = train_cvae(data, device=device, progress_bar=progress_bar, logger=logger, **settings)
         seconds = time.perf_counter() - tick
         logger.close()
-        tmp = folder / f".{CVAE_FILE}.{os.getpid()}.tmp"
-        cvae.save(tmp)
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:
+            cvae.save(tmp)
         meta = {
             "dataset": data.dataset_id,
             "settings": settings,
             "wall_s": seconds,
             "gradient_steps_per_s": settings["n_steps"] / seconds if seconds > 0 else None,
         }
-        (folder / "cvae.json").write_text(json.dumps(meta, indent=2))
+        atomic_write_text(folder / "cvae.json", json.dumps(meta, indent=2))
     return path, {
         "cvae_cached": False,
         "cvae_path": str(path),

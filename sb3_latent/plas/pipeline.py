@@ -15,7 +15,6 @@
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -24,6 +23,7 @@ from stable_baselines3 import TD3
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.utils import get_device
 
+from sb3_latent.atomic import atomic_copy
 from sb3_latent.data import OfflineData
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.plas.agent import CVAE_FILE
@@ -108,10 +108,7 @@ def make_plas(
     if cvae_dir is not None:
         if isinstance(cvae, ConditionalVAE):
             raise ValueError("cvae_dir copies a CVAE file: pass cvae as a path (or None).")
-        local = Path(cvae_dir) / CVAE_FILE
-        local.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(cvae, local)
-        cvae = local
+        cvae = atomic_copy(cvae, Path(cvae_dir) / CVAE_FILE)
     wrapped = LatentActionWrapper(
         data.make_env() if env is None else env, cvae, max_latent_action=max_latent_action, phi=phi
     )

@@ -149,9 +149,27 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--resume",
         action="store_true",
-        help="continue the latest run of ALGO on DATASET_ID from its last checkpoint",
+        help="continue a run of ALGO on DATASET_ID (the latest, or --exp-id) from its last valid checkpoint",
+    )
+    _add_exp_id(p)
+    p.add_argument(
+        "--keep-checkpoints",
+        type=_int_at_least(1),
+        default=3,
+        metavar="K",
+        help="keep the newest K checkpoints (and the one of the best evaluation); older ones are deleted",
     )
     p.set_defaults(func=_run_train)
+
+
+def _add_exp_id(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--exp-id",
+        type=_int_at_least(0),
+        default=0,
+        metavar="N",
+        help="run number N of <dataset slug>_<N>; 0: the latest",
+    )
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:
@@ -182,6 +200,8 @@ def _run_train(args: argparse.Namespace) -> int:
             tensorboard_log=args.tensorboard_log,
             no_progress=args.no_progress,
             resume=args.resume,
+            exp_id=args.exp_id,
+            keep_checkpoints=args.keep_checkpoints,
         )
         train(train_args)
     except KeyboardInterrupt:
@@ -212,13 +232,7 @@ def _enjoy_parser(sub: argparse._SubParsersAction) -> None:
         ),
     )
     _add_run_selection(p)
-    p.add_argument(
-        "--exp-id",
-        type=_int_at_least(0),
-        default=0,
-        metavar="N",
-        help="run number N of <dataset slug>_<N>; 0: the latest",
-    )
+    _add_exp_id(p)
     p.add_argument(
         "--n-episodes", type=_int_at_least(1), default=10, metavar="K", help="episodes to roll out"
     )

@@ -24,6 +24,7 @@ import gymnasium as gym
 import yaml
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, make_output_format
 
+from sb3_latent.atomic import atomic_write_text
 from sb3_latent.data import dataset_env, dataset_score_fn
 from sb3_latent.offline import latest_checkpoint
 from sb3_latent.zoo.algos import get_algo
@@ -74,11 +75,21 @@ def run_folder(log_folder: str | Path, algo: str, dataset_id: str, exp_id: int =
 
 
 def new_run_dir(log_folder: str | Path, algo: str, dataset_id: str) -> Path:
-    """Create ``LOG_DIR/ALGO/<slug>_<N+1>`` (N: the latest run's number)."""
-    ids = run_ids(log_folder, algo, dataset_id)
-    run_dir = Path(log_folder) / algo / f"{dataset_slug(dataset_id)}_{(ids[-1] if ids else 0) + 1}"
-    run_dir.mkdir(parents=True, exist_ok=False)
-    return run_dir
+    """Create ``LOG_DIR/ALGO/<slug>_<N>`` with N one more than the latest run's.
+
+    ``mkdir`` is atomic: two runs starting together (seeds of one grid) never get the same N;
+    the one that loses the race takes the next number.
+    """
+    base = Path(log_folder) / algo
+    base.mkdir(parents=True, exist_ok=True)
+    n = max(run_ids(log_folder, algo, dataset_id), default=0) + 1
+    while True:
+        run_dir = base / f"{dataset_slug(dataset_id)}_{n}"
+        try:
+            run_dir.mkdir()
+            return run_dir
+        except FileExistsError:
+            n += 1
 
 
 def read_yaml(path: Path) -> dict[str, Any]:
@@ -86,7 +97,7 @@ def read_yaml(path: Path) -> dict[str, Any]:
 
 
 def write_yaml(path: Path, content: dict[str, Any]) -> None:
-    path.write_text(yaml.safe_dump(content, sort_keys=True, default_flow_style=None))
+    atomic_write_text(path, yaml.safe_dump(content, sort_keys=True, default_flow_style=None))
 
 
 class ResumableCSVOutputFormat(CSVOutputFormat):

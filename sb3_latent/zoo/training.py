@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from sb3_latent.atomic import atomic_write_text
 from sb3_latent.data import load
 from sb3_latent.evaluation import vec_env
 from sb3_latent.offline import latest_checkpoint, train_offline
@@ -58,6 +59,8 @@ class TrainArgs:
     tensorboard_log: str | None = None
     no_progress: bool = False
     resume: bool = False
+    exp_id: int = 0
+    keep_checkpoints: int | None = 3
     verbose: int = 1
 
 
@@ -111,13 +114,15 @@ def _summary(
 
     import sb3_latent
 
-    timesteps, results, normalized = [], [], []
+    timesteps, results, normalized, successes = [], [], [], []
     if (run_dir / EVALUATIONS).is_file():
         with np.load(run_dir / EVALUATIONS) as ev:
             timesteps = [int(t) for t in ev["timesteps"]]
             results = [float(np.mean(r)) for r in ev["results"]]
             if "normalized_scores" in ev:
                 normalized = [float(np.mean(r)) for r in ev["normalized_scores"]]
+            if "successes" in ev:  # goal envs: the fraction of evaluation episodes that succeeded
+                successes = [float(np.mean(r)) for r in ev["successes"]]
     stats = getattr(model, "offline_stats", {}) or {}
     summary = {
         "algo": algo.name,
@@ -129,6 +134,8 @@ def _summary(
         "best_normalized_score": max(normalized) if normalized else None,
         "final_return": results[-1] if results else None,
         "best_return": max(results) if results else None,
+        "final_success_rate": successes[-1] if successes else None,
+        "best_success_rate": max(successes) if successes else None,
         "gradient_steps_per_s": stats.get("gradient_steps_per_s"),
         "wall_s": wall_s,
         "package_version": sb3_latent.__version__,
@@ -171,7 +178,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
     resumed_from: int | None = None
     checkpoint = None
     if args.resume:
-        run_dir = run_folder(args.log_folder, algo.name, args.dataset)
+        run_dir = run_folder(args.log_folder, algo.name, args.dataset, args.exp_id)
         if (run_dir / SUMMARY_FILE).is_file():
             summary = json.loads((run_dir / SUMMARY_FILE).read_text())
             print(f"{run_dir} finished ({summary['n_timesteps']} gradient steps): nothing to resume.")
@@ -277,6 +284,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         reset_num_timesteps=checkpoint is None,
         tb_log_name=run_dir.name,
         final_evaluation=True,
+        keep_checkpoints=args.keep_checkpoints,
     )
     model.save(run_dir / FINAL_MODEL)
     artifacts = algo.save_artifacts(model, model_env, run_dir)
@@ -284,7 +292,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
     summary = _summary(
         args, algo, model, env_name, run_dir, time.perf_counter() - start, info, artifacts, resumed_from
     )
-    (run_dir / SUMMARY_FILE).write_text(json.dumps(summary, indent=2))
+    atomic_write_text(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
     if args.verbose:
         score = summary["final_normalized_score"]
         print(
