@@ -30,9 +30,17 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_latent.data import OfflineData
 from sb3_latent.plas.agent import CVAE_FILE
-from sb3_latent.plas.pipeline import VARIANTS as PLAS_VARIANTS
 from sb3_latent.zoo.config import ConfigError
 from sb3_latent.zoo.keys import COMMON_KEYS, DATA_KEYS, HARMLESS_VALUES, PLAS_KEYS, REJECTED_KEYS
+from sb3_latent.zoo.validation import (
+    AUTO_REWARD_SCALE,
+    RULES,
+    Rule,
+    building,
+    check_combinations,
+    check_values,
+    policy_rule,
+)
 
 #: constructor arguments the runner passes itself
 _RUNNER_ARGS = {"self", "policy", "env", "dataset", "_init_setup_model", "args", "kwargs"}
@@ -64,15 +72,6 @@ def constructor_keys(cls: type) -> dict[str, Any]:
     return keys
 
 
-def _coerce_ints(hyperparams: dict[str, Any], defaults: dict[str, Any]) -> None:
-    """``!!float 1e6`` for an int argument (``n_timesteps``, ``batch_size``) becomes the int 1000000."""
-    for key, value in hyperparams.items():
-        default = defaults.get(key)
-        is_int = isinstance(default, int) and not isinstance(default, bool)
-        if is_int and isinstance(value, float) and value.is_integer():
-            hyperparams[key] = int(value)
-
-
 @dataclass
 class BuildOptions:
     """How the runner builds a model: SB3's ``seed`` / ``device`` / ``verbose``, and where PLAS keeps its CVAE."""
@@ -96,6 +95,8 @@ class Algo:
     default_policy: str = "MlpPolicy"
     #: the algorithm z-scores observations (and scales rewards) from the dataset itself
     normalizes_itself: bool = False
+    #: keys that pick the model class, so are checked before its keys are known
+    selecting_keys: tuple[str, ...] = ()
 
     def model_class(self, hyperparams: dict[str, Any]) -> type[OffPolicyAlgorithm]:
         raise NotImplementedError
@@ -114,21 +115,32 @@ class Algo:
         keys.update(self.own_keys())
         return keys
 
+    def policy_names(self, hyperparams: dict[str, Any]) -> tuple[str, ...]:
+        """The accepted ``policy`` names (the model class's SB3 aliases)."""
+        return tuple(getattr(self.model_class(hyperparams), "policy_aliases", {}))
+
+    def rules(self, hyperparams: dict[str, Any]) -> dict[str, Rule]:
+        """Key -> what it accepts (:data:`sb3_latent.zoo.validation.RULES`, ``policy`` narrowed to this algorithm)."""
+        rules = dict(RULES, policy=policy_rule(self.policy_names(hyperparams)))
+        if self.normalizes_itself:
+            rules["reward_scale"] = AUTO_REWARD_SCALE
+        return rules
+
     def check(self, hyperparams: dict[str, Any], source: dict[str, str] | None = None) -> dict[str, Any]:
-        """Validate raw hyperparameters; return them with harmless rejected keys dropped and ints coerced."""
+        """Validate raw hyperparameters (keys and values, before anything is built or trained).
+
+        :return: them with harmless rejected keys dropped and integral floats of integer keys made ints.
+        :raises ConfigError: for a rejected or unknown key, or a value out of range / of the wrong type,
+            naming the key, the value, what it must be and where it came from (``source``).
+        """
         from sb3_latent.zoo.config import check_keys
 
         hp = {k: v for k, v in hyperparams.items() if not (k in HARMLESS_VALUES and v in HARMLESS_VALUES[k])}
-        if "variant" in hp and isinstance(self, PLASAlgo) and hp["variant"] not in PLAS_VARIANTS:
-            raise ConfigError(
-                f"{self.name}: variant must be one of {', '.join(PLAS_VARIANTS)}, got {hp['variant']!r}."
-            )
+        check_values(self.name, {k: hp[k] for k in self.selecting_keys if k in hp}, RULES, source=source)
         valid = self.valid_keys(hp)
         check_keys(hp, valid, REJECTED_KEYS, self.name, source)
-        _coerce_ints(hp, valid)
-        n = hp.get("n_timesteps", valid["n_timesteps"])
-        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-            raise ConfigError(f"{self.name}: n_timesteps must be a non-negative integer, got {n!r}.")
+        hp, parsed = check_values(self.name, hp, self.rules(hp), valid, source)
+        check_combinations(self.name, parsed, valid, source)
         return hp
 
     # -- building ---------------------------------------------------------------------------------
@@ -159,7 +171,8 @@ class Algo:
         :param options: :class:`BuildOptions` fields (``device``, ``seed``, ``verbose``, ``run_dir``...).
         """
         ctor, own = self.split(hyperparams)
-        return self._build(hyperparams, ctor, own, data, env, BuildOptions(**options))
+        with building(self.name, hyperparams):
+            return self._build(hyperparams, ctor, own, data, env, BuildOptions(**options))
 
     def _build(
         self, hyperparams: dict[str, Any], ctor: dict[str, Any], own: dict[str, Any], data: OfflineData, env: gym.Env,
@@ -250,6 +263,7 @@ class PLASAlgo(Algo):
     """PLAS: the zoo's keys mapped to :func:`sb3_latent.plas.make_plas` (the CVAE cached per dataset and settings)."""
 
     default_policy = "LatentTD3Policy"
+    selecting_keys = ("variant",)
 
     def __init__(self, name: str, perturbation: bool, summary: str):
         self.name, self.perturbation, self.summary = name, perturbation, summary
@@ -258,6 +272,9 @@ class PLASAlgo(Algo):
         from sb3_latent.plas.pipeline import plas_class
 
         return plas_class(hyperparams.get("variant", PLAS_KEYS["variant"]))
+
+    def policy_names(self, hyperparams: dict[str, Any]) -> tuple[str, ...]:
+        return ("LatentTD3Policy", "MlpPolicy")  # make_plas maps both to LatentTD3Policy
 
     def own_keys(self) -> dict[str, Any]:
         keys = {**super().own_keys(), **PLAS_KEYS}

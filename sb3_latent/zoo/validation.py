@@ -1,0 +1,515 @@
+"""Every hyperparameter value checked before a run starts: one table of rules, one line per bad value.
+
+:data:`RULES` maps each key any ``--algo`` accepts to what it accepts (type, range, choices);
+:data:`FREE_FORM` lists the few keys whose values are checked elsewhere. ``Algo.check``
+(:mod:`sb3_latent.zoo.algos`) runs :func:`check_values` and :func:`check_combinations` on the
+merged config + ``--hyperparams`` values, before a run folder is made, so a bad value stops the
+command with a :class:`~sb3_latent.zoo.config.ConfigError` like::
+
+    dqs: n_diffusion_steps must be a positive integer, got -1 (from --hyperparams; default 5).
+
+What a rule cannot see (an unknown ``policy_kwargs`` entry, a value a constructor rejects for its
+own reasons) is caught by :func:`building`, which turns the constructor's ``ValueError`` /
+``TypeError`` / ``AssertionError`` into a ``ConfigError`` naming the keys the error mentions.
+:func:`check_device` is ``--device``'s check: a device torch cannot use on this machine is an error,
+not a silent fall-back to the CPU.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import re
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import torch as th
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
+from torch import nn
+
+from sb3_latent.data.errors import DatasetError
+from sb3_latent.dqs.dqs import Q_GUIDANCES, TARGET_UPDATES
+from sb3_latent.dqs.policies import CANDIDATE_SELECTIONS
+from sb3_latent.models.diffusion import SCHEDULES
+from sb3_latent.plas.pipeline import VARIANTS as PLAS_VARIANTS
+from sb3_latent.zoo.config import ConfigError, parse_value
+
+
+class Invalid(Exception):
+    """A value a rule does not accept: ``path`` (``"['net_arch']"`` inside a mapping), what it must be, the value."""
+
+    def __init__(self, expected: str, value: Any, path: str = ""):
+        super().__init__(expected)
+        self.expected, self.value, self.path = expected, value, path
+
+
+def _show(value: Any) -> str:
+    return value.__name__ if isinstance(value, type) else repr(value)
+
+
+# ----------------------------------------------------------------------------------------------
+# Rules
+# ----------------------------------------------------------------------------------------------
+class Rule:
+    """What one value accepts: :meth:`accept` returns it (integral floats made ints) or raises :class:`Invalid`."""
+
+    def describe(self) -> str:
+        raise NotImplementedError
+
+    def accept(self, value: Any) -> Any:
+        raise NotImplementedError
+
+    def fail(self, value: Any) -> Invalid:
+        return Invalid(self.describe(), value)
+
+
+@dataclass(frozen=True)
+class Number(Rule):
+    """A finite real number (not a bool), optionally an integer, within ``[low, high]`` (``*_open``: excluded)."""
+
+    integer: bool = False
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+
+    def describe(self) -> str:
+        kind = "integer" if self.integer else "number"
+        if self.high is None and self.low == 0:
+            return f"a positive {kind}" if self.low_open else f"a non-negative {kind}"
+        if self.integer and self.high is None and self.low == 1 and not self.low_open:
+            return "a positive integer"
+        if self.low is not None and self.high is not None:
+            left, right = "(" if self.low_open else "[", ")" if self.high_open else "]"
+            return f"a {kind} in {left}{self.low:g}, {self.high:g}{right}"
+        if self.low is not None:
+            return f"a {kind} {'>' if self.low_open else '>='} {self.low:g}"
+        if self.high is not None:
+            return f"a {kind} {'<' if self.high_open else '<='} {self.high:g}"
+        return f"a finite {kind}" if not self.integer else "an integer"
+
+    def accept(self, value: Any) -> Any:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
+            raise self.fail(value)
+        if self.integer:
+            if not float(value).is_integer():
+                raise self.fail(value)
+            value = int(value)
+        low_bad = self.low is not None and (value <= self.low if self.low_open else value < self.low)
+        high_bad = self.high is not None and (value >= self.high if self.high_open else value > self.high)
+        if low_bad or high_bad:
+            raise self.fail(value)
+        return value
+
+
+@dataclass(frozen=True)
+class Predicate(Rule):
+    """A value ``test`` returns True for; ``description`` says what that is."""
+
+    description: str
+    test: Callable[[Any], bool]
+
+    def describe(self) -> str:
+        return self.description
+
+    def accept(self, value: Any) -> Any:
+        if not self.test(value):
+            raise self.fail(value)
+        return value
+
+
+def choice(*options: Any) -> Rule:
+    """One of a few values (strings, None)."""
+    shown = repr(options[0]) if len(options) == 1 else f"one of {', '.join(str(o) for o in options)}"
+    return Predicate(shown, lambda v: any(v is o or (isinstance(v, str) and v == o) for o in options))
+
+
+def subclass(base: type, name: str = "") -> Rule:
+    """A class derived from ``base`` (``name``: how the message names it; default its dotted path)."""
+    return Predicate(
+        f"a subclass of {name or f'{base.__module__}.{base.__qualname__}'}",
+        lambda v: isinstance(v, type) and issubclass(v, base),
+    )
+
+
+@dataclass(frozen=True)
+class AnyOf(Rule):
+    """The first of ``rules`` that accepts the value."""
+
+    rules: tuple[Rule, ...]
+
+    def describe(self) -> str:
+        return " or ".join(r.describe() for r in self.rules)
+
+    def accept(self, value: Any) -> Any:
+        for rule in self.rules:
+            try:
+                return rule.accept(value)
+            except Invalid as exc:
+                if exc.path:  # a mapping of the right kind with one bad entry: report that entry
+                    raise
+        raise self.fail(value)
+
+
+def nullable(rule: Rule) -> Rule:
+    """``rule`` or None."""
+    return AnyOf((rule, choice(None)))
+
+
+@dataclass(frozen=True)
+class Schedule(Rule):
+    """A learning-rate schedule (``lin_3e-4`` once parsed; any SB3 schedule) whose initial value ``start`` accepts."""
+
+    start: Rule
+
+    def describe(self) -> str:
+        return f"a schedule lin_<x> with x {self.start.describe()} (e.g. lin_3e-4)"
+
+    def accept(self, value: Any) -> Any:
+        if isinstance(value, (str, type)) or not callable(value):
+            raise self.fail(value)
+        try:
+            self.start.accept(value(1.0))
+        except Invalid:
+            raise self.fail(value) from None
+        return value
+
+
+@dataclass(frozen=True)
+class Sizes(Rule):
+    """Layer sizes: a list of positive integers, at least ``min_len`` of them."""
+
+    min_len: int = 0
+
+    def describe(self) -> str:
+        return "a non-empty list of positive integers" if self.min_len else "a list of positive integers"
+
+    def accept(self, value: Any) -> Any:
+        if not isinstance(value, (list, tuple)) or len(value) < self.min_len:
+            raise self.fail(value)
+        try:
+            return [Number(integer=True, low=1).accept(v) for v in value]
+        except Invalid:
+            raise self.fail(value) from None
+
+
+@dataclass(frozen=True)
+class Keyed(Rule):
+    """A mapping; the entries named in ``rules`` are checked, others are left to the constructor (unless ``closed``)."""
+
+    rules: Mapping[str, Rule]
+    closed: bool = False
+    what: str = "a mapping (dict(...))"
+
+    def describe(self) -> str:
+        return self.what
+
+    def accept(self, value: Any) -> Any:
+        if not isinstance(value, Mapping):
+            raise self.fail(value)
+        if self.closed and set(value) - set(self.rules):
+            raise self.fail(value)
+        out = dict(value)
+        for key, rule in self.rules.items():
+            if key in value:
+                try:
+                    out[key] = rule.accept(value[key])
+                except Invalid as exc:
+                    raise Invalid(exc.expected, exc.value, f"[{key!r}]{exc.path}") from None
+        return out
+
+
+@dataclass(frozen=True)
+class EntCoef(Rule):
+    """SAC's ``ent_coef``: a positive number, ``"auto"`` or ``"auto_<initial value>"`` (positive)."""
+
+    def describe(self) -> str:
+        return "a positive number, 'auto' or 'auto_<initial value>' (e.g. auto_0.1)"
+
+    def accept(self, value: Any) -> Any:
+        if isinstance(value, str):
+            match = re.fullmatch(r"auto(?:_(?P<init>.+))?", value)
+            init = match and match.group("init")
+            try:
+                if match and (init is None or float(init) > 0):
+                    return value
+            except ValueError:
+                pass
+            raise self.fail(value)
+        try:
+            return POSITIVE.accept(value)
+        except Invalid:
+            raise self.fail(value) from None
+
+
+POSITIVE = Number(low=0, low_open=True)
+NON_NEGATIVE = Number(low=0)
+UNIT = Number(low=0, high=1)
+POSITIVE_INT = Number(integer=True, low=1)
+NON_NEGATIVE_INT = Number(integer=True, low=0)
+FLAG = Predicate("true or false", lambda v: isinstance(v, bool))
+LEARNING_RATE = AnyOf((POSITIVE, Schedule(POSITIVE)))
+MAPPING = Keyed({})
+NET_ARCH = AnyOf((Sizes(), Keyed({"pi": Sizes(), "qf": Sizes()}, closed=True, what="dict(pi=[...], qf=[...])")))
+#: entries of ``policy_kwargs`` checked here (any policy: SB3's, LatentTD3Policy, DiffusionPolicy, BC's)
+POLICY_KWARGS_RULES: dict[str, Rule] = {
+    "net_arch": NET_ARCH,
+    "critic_net_arch": Sizes(),
+    "n_critics": POSITIVE_INT,
+    "n_quantiles": POSITIVE_INT,
+    "actor_lr_scale": POSITIVE,
+    "time_dim": POSITIVE_INT,
+    "time_hidden_dim": POSITIVE_INT,
+    "share_features_extractor": FLAG,
+    "activation_fn": subclass(nn.Module, "nn.Module (e.g. nn.ReLU)"),
+    "optimizer_class": subclass(th.optim.Optimizer, "th.optim.Optimizer (e.g. th.optim.Adam)"),
+    "optimizer_kwargs": nullable(MAPPING),
+    "features_extractor_class": subclass(BaseFeaturesExtractor),
+    "features_extractor_kwargs": nullable(MAPPING),
+}
+
+#: key -> what it accepts, for every key of every ``--algo`` (``policy`` is narrowed per algorithm)
+RULES: dict[str, Rule] = {
+    # the runner's keys (zoo/keys.py)
+    "n_timesteps": NON_NEGATIVE_INT,
+    "env_kwargs": nullable(MAPPING),
+    "policy": subclass(BasePolicy),  # or one of the algorithm's policy names: policy_rule, Algo.rules
+    "normalize_observations": FLAG,
+    "reward_scale": POSITIVE,
+    "reward_shift": Number(),
+    # SB3 / sb3-contrib off-policy algorithms
+    "learning_rate": LEARNING_RATE,
+    "batch_size": POSITIVE_INT,
+    "tau": Number(low=0, high=1, low_open=True),
+    "gamma": UNIT,
+    "policy_delay": POSITIVE_INT,
+    "target_policy_noise": NON_NEGATIVE,
+    "target_noise_clip": NON_NEGATIVE,
+    "stats_window_size": POSITIVE_INT,
+    "policy_kwargs": nullable(Keyed(POLICY_KWARGS_RULES)),
+    "ent_coef": EntCoef(),
+    "target_entropy": AnyOf((choice("auto"), Number())),
+    "target_update_interval": POSITIVE_INT,
+    "top_quantiles_to_drop_per_net": NON_NEGATIVE_INT,
+    # PLAS, PLAS+P (zoo/keys.py PLAS_KEYS, phi) and the reference update (lmbda)
+    "variant": choice(*PLAS_VARIANTS),
+    "cvae_n_timesteps": NON_NEGATIVE_INT,
+    "cvae_batch_size": POSITIVE_INT,
+    "cvae_learning_rate": POSITIVE,
+    "cvae_hidden_sizes": Sizes(min_len=1),
+    "cvae_latent_dim": nullable(POSITIVE_INT),
+    "cvae_kl_weight": NON_NEGATIVE,
+    "cvae_seed": NON_NEGATIVE_INT,
+    "max_latent_action": POSITIVE,
+    "phi": NON_NEGATIVE,
+    "lmbda": UNIT,
+    # DQS, Diffusion-QL, Diffusion-BC
+    "critic_learning_rate": nullable(LEARNING_RATE),
+    "lr_decay": choice("cosine", None),
+    "n_diffusion_steps": POSITIVE_INT,
+    "schedule": choice(*SCHEDULES),
+    "n_action_candidates": POSITIVE_INT,
+    "candidate_selection": choice(*CANDIDATE_SELECTIONS),
+    "selection_temperature": POSITIVE,
+    "action_noise_scale": NON_NEGATIVE,
+    "eta": NON_NEGATIVE,
+    "q_guidance": choice(*Q_GUIDANCES),
+    "late_fraction": UNIT,
+    "max_q_backup": FLAG,
+    "n_backup_samples": POSITIVE_INT,
+    "critic_layer_norm": FLAG,
+    "grad_norm": nullable(Number()),  # None or <= 0: no clipping
+    "ema_decay": UNIT,
+    "ema_start": NON_NEGATIVE_INT,
+    "ema_interval": POSITIVE_INT,
+    "target_update": choice(*TARGET_UPDATES, None),
+    "weight_decay": NON_NEGATIVE,
+    "q_divergence_bound": nullable(POSITIVE),
+}
+#: keys whose values no rule here checks, and who checks them instead
+FREE_FORM: dict[str, str] = {
+    "callback": "rl_zoo3's callback syntax, read by rl_zoo3.utils.get_callback_list",
+}
+#: ``reward_scale`` of the algorithms that scale rewards from the dataset themselves (DQS and presets)
+AUTO_REWARD_SCALE = AnyOf((choice("auto"), POSITIVE))
+
+
+def policy_rule(names: Sequence[str]) -> Rule:
+    """``policy``: one of the algorithm's policy names, or a policy class."""
+    return AnyOf((choice(*names), subclass(BasePolicy)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Checking
+# ----------------------------------------------------------------------------------------------
+def _where(keys: Sequence[str], source: Mapping[str, str] | None) -> list[str]:
+    return list(dict.fromkeys(source[k] for k in keys if source and k in source))
+
+
+def check_values(
+    algo: str,
+    hyperparams: Mapping[str, Any],
+    rules: Mapping[str, Rule],
+    defaults: Mapping[str, Any] | None = None,
+    source: Mapping[str, str] | None = None,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Check every value that has a rule (values parsed first, as the model will get them).
+
+    :return: (the raw values, integral floats of integer keys made ints: what ``config.yml`` keeps;
+        the parsed values, for :func:`check_combinations`)
+    :raises ConfigError: naming the key, the bad value, what it must be, where it came from and
+        the default.
+    """
+    raw_out, parsed_out = dict(hyperparams), {}
+    for key, raw in hyperparams.items():
+        try:
+            parsed = parse_value(key, raw)
+        except ConfigError as exc:
+            note = "".join(f" (from {where})" for where in _where([key], source))
+            raise ConfigError(f"{algo}: {str(exc).rstrip('.')}{note}.") from None
+        rule = rules.get(key)
+        if rule is None:
+            parsed_out[key] = parsed
+            continue
+        try:
+            parsed_out[key] = rule.accept(parsed)
+        except Invalid as exc:
+            shown = raw if not exc.path and isinstance(raw, str) else exc.value
+            notes = [f"from {where}" for where in _where([key], source)]
+            if not exc.path and defaults is not None and defaults.get(key) is not None:
+                notes.append(f"default {_show(defaults[key])}")
+            note = f" ({'; '.join(notes)})" if notes else ""
+            raise ConfigError(f"{algo}: {key}{exc.path} must be {exc.expected}, got {_show(shown)}{note}.") from None
+        if isinstance(raw, numbers.Real) and not isinstance(raw, bool):
+            raw_out[key] = parsed_out[key]
+    return raw_out, parsed_out
+
+
+Combination = Callable[[Mapping[str, Any]], "tuple[tuple[str, ...], str] | None"]
+
+
+def _late_level(v: Mapping[str, Any]) -> tuple[tuple[str, ...], str] | None:
+    if v.get("q_guidance") != "late_as_published" or "late_fraction" not in v:
+        return None
+    level = int(v["late_fraction"] * v["n_diffusion_steps"])
+    if level >= 1:
+        return None
+    return ("q_guidance", "late_fraction", "n_diffusion_steps"), (
+        f"q_guidance='late_as_published' needs int(late_fraction * n_diffusion_steps) >= 1, got "
+        f"int({v['late_fraction']:g} * {v['n_diffusion_steps']}) = {level}: raise late_fraction or n_diffusion_steps"
+    )
+
+
+def _quantiles_left(v: Mapping[str, Any]) -> tuple[tuple[str, ...], str] | None:
+    if "top_quantiles_to_drop_per_net" not in v:
+        return None
+    n_quantiles = (v.get("policy_kwargs") or {}).get("n_quantiles", 25)  # TQCPolicy's default
+    drop = v["top_quantiles_to_drop_per_net"]
+    if drop < n_quantiles:
+        return None
+    return ("top_quantiles_to_drop_per_net", "policy_kwargs"), (
+        f"top_quantiles_to_drop_per_net must be < policy_kwargs n_quantiles ({n_quantiles}), got {drop}: "
+        "no quantile would be left for the target"
+    )
+
+
+#: checks of values that are only wrong together: values (defaults filled) -> (keys, message) or None
+COMBINATIONS: tuple[Combination, ...] = (_late_level, _quantiles_left)
+
+
+def check_combinations(
+    algo: str, parsed: Mapping[str, Any], defaults: Mapping[str, Any], source: Mapping[str, str] | None = None
+) -> None:
+    """Raise :class:`ConfigError` for values each valid but wrong together (:data:`COMBINATIONS`)."""
+    values = {**defaults, **parsed}
+    for combination in COMBINATIONS:
+        found = combination(values)
+        if found is not None:
+            keys, message = found
+            where = _where(keys, source)
+            note = f" (from {', '.join(where)})" if where else ""
+            raise ConfigError(f"{algo}: {message}{note}.")
+
+
+def _named_keys(text: str, hyperparams: Mapping[str, Any]) -> list[str]:
+    """The keys (and ``key['entry']`` of mapping values) that ``text`` mentions."""
+
+    def said(name: str) -> bool:
+        return re.search(rf"(?<![\w.]){re.escape(name)}(?!\w)", text) is not None
+
+    named = []
+    for key, value in hyperparams.items():
+        entries = [f"{key}[{k!r}]" for k in value if said(str(k))] if isinstance(value, Mapping) else []
+        named += entries or ([key] if said(key) else [])
+    return named
+
+
+class ConfigTypeError(ConfigError, TypeError):
+    """A constructor's ``TypeError`` as a :class:`ConfigError` (still caught by ``except TypeError``)."""
+
+
+class ConfigAssertionError(ConfigError, AssertionError):
+    """A constructor's ``AssertionError`` as a :class:`ConfigError` (still caught by ``except AssertionError``)."""
+
+
+_KINDS: tuple[tuple[type[Exception], type[ConfigError]], ...] = (
+    (TypeError, ConfigTypeError),
+    (AssertionError, ConfigAssertionError),
+)
+
+
+@contextmanager
+def building(algo: str, hyperparams: Mapping[str, Any]) -> Iterator[None]:
+    """The backstop of the rules: a ``ValueError`` / ``TypeError`` / ``AssertionError`` raised while the
+    model is built from ``hyperparams`` becomes a one-line :class:`ConfigError` naming the keys it mentions
+    (of the original kind too, so code catching that still does; the original is its ``__cause__``)."""
+    try:
+        yield
+    except (ConfigError, DatasetError):
+        raise
+    except (ValueError, TypeError, AssertionError) as exc:
+        text = " ".join(str(exc).split()) or "(no message)"
+        keys = _named_keys(text, hyperparams)
+        hint = f"check {', '.join(keys)}" if keys else "the error names no hyperparameter: check the values given"
+        kind = next((k for base, k in _KINDS if isinstance(exc, base)), ConfigError)
+        raise kind(
+            f"{algo}: building the model from the hyperparameters failed: {type(exc).__name__}: {text} ({hint})."
+        ) from exc
+
+
+# ----------------------------------------------------------------------------------------------
+# --device
+# ----------------------------------------------------------------------------------------------
+_BACKEND_NAMES = {"cuda": "CUDA", "mps": "MPS"}
+
+
+def check_device(device: str) -> str:
+    """``device`` when torch can use it on this machine (``auto``, ``cpu`` always).
+
+    :raises ConfigError: ``CUDA is not available on this machine: use --device cpu or auto`` (and
+        the same for MPS or any other backend), or the device string is not a torch device.
+    """
+    if device in ("auto", "cpu"):
+        return device
+    try:
+        kind = th.device(device)
+    except (RuntimeError, TypeError, ValueError) as exc:
+        raise ConfigError(f"--device {device}: not a torch device ({exc}); use cpu, cuda, mps or auto.") from None
+    if kind.type == "mps":
+        available, count = th.backends.mps.is_available(), 1
+    else:
+        backend = getattr(th, kind.type, None)
+        is_available = getattr(backend, "is_available", None)
+        available = bool(callable(is_available) and is_available())
+        count = backend.device_count() if available and hasattr(backend, "device_count") else 1
+    name = _BACKEND_NAMES.get(kind.type, kind.type)
+    if not available:
+        raise ConfigError(f"--device {device}: {name} is not available on this machine: use --device cpu or auto.")
+    if kind.index is not None and kind.index >= count:
+        raise ConfigError(
+            f"--device {device}: this machine has {count} {name} device(s) (0 to {count - 1}): use one of them, cpu or auto."
+        )
+    return device
