@@ -71,6 +71,7 @@ def test_train_flags_are_the_issue_contract():
         "--resume",
         "--exp-id",
         "--keep-checkpoints",
+        "--gym-packages",
     }
     enjoy = {s for a in _subparsers()["enjoy"]._actions for s in a.option_strings}
     assert enjoy == {
@@ -85,6 +86,7 @@ def test_train_flags_are_the_issue_contract():
         "--deterministic",
         "--render",
         "--record-video",
+        "--gym-packages",
     }
 
 
@@ -300,6 +302,7 @@ class RenderPointEnv(gym.Env):
 
 
 def test_enjoy_records_videos_and_explains_a_missing_renderer(minari_root, pendulum_id, tmp_path, capsys):
+    pytest.importorskip("moviepy", reason="--record-video needs moviepy (the zoo extra): pip install 'sb3-latent[zoo]'")
     from sb3_latent.collect import BehaviourPolicy, collect
 
     env_id = "sb3_latent_test/RenderPoint-v0"

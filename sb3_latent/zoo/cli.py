@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from sb3_latent.cli_utils import HelpFormatter, print_error
+from sb3_latent.registration import add_gym_packages_argument
 
 ALGO_HELP = (
     "plas, plas_p (with perturbation), dqs, diffusion_ql, diffusion_bc, bc, td3 (plain offline TD3), "
@@ -101,8 +102,10 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         "--env",
         default=None,
         metavar="ENV_ID",
-        help="Gymnasium env id to evaluate in (default: the dataset's own eval env)",
+        help="Gymnasium env id to evaluate in, MODULE:ENV_ID or an id registered by --gym-packages "
+        "(default: the dataset's own eval env)",
     )
+    add_gym_packages_argument(p)
     p.add_argument(
         "-conf",
         "--conf-file",
@@ -128,7 +131,12 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--eval-episodes", type=_int_at_least(1), default=10, metavar="N", help="episodes per evaluation"
     )
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto", help="torch device")
+    p.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda", "mps"),
+        default="auto",
+        help="torch device; cuda or mps must be available (auto: cuda when it is, else cpu)",
+    )
     p.add_argument(
         "--hyperparams",
         nargs="+",
@@ -174,16 +182,19 @@ def _add_exp_id(p: argparse.ArgumentParser) -> None:
 
 def _known_errors() -> tuple[type[BaseException], ...]:
     from sb3_latent.data import DatasetError
+    from sb3_latent.registration import EnvIdError
     from sb3_latent.zoo.config import ConfigError
 
-    return ConfigError, DatasetError, FileNotFoundError
+    return ConfigError, DatasetError, EnvIdError, FileNotFoundError
 
 
 def _run_train(args: argparse.Namespace) -> int:
     from sb3_latent.zoo.config import parse_hyperparams_arg
     from sb3_latent.zoo.training import TrainArgs, train
+    from sb3_latent.zoo.validation import check_device
 
     try:
+        check_device(args.device)
         hyperparams = parse_hyperparams_arg(args.hyperparams)
         train_args = TrainArgs(
             algo=args.algo,
@@ -202,6 +213,7 @@ def _run_train(args: argparse.Namespace) -> int:
             resume=args.resume,
             exp_id=args.exp_id,
             keep_checkpoints=args.keep_checkpoints,
+            gym_packages=list(args.gym_packages),
         )
         train(train_args)
     except KeyboardInterrupt:
@@ -244,6 +256,7 @@ def _enjoy_parser(sub: argparse._SubParsersAction) -> None:
         metavar="DIR",
         help="record every episode to DIR as mp4 (default: off)",
     )
+    add_gym_packages_argument(p)
     p.set_defaults(func=_run_enjoy)
 
 
@@ -260,6 +273,7 @@ def _run_enjoy(args: argparse.Namespace) -> int:
             deterministic=args.deterministic,
             render=args.render,
             record_video=args.record_video,
+            gym_packages=args.gym_packages,
         )
     except _known_errors() as exc:
         return print_error("enjoy", exc)

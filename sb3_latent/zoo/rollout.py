@@ -2,12 +2,25 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from pathlib import Path
+
 import gymnasium as gym
 
 from sb3_latent.evaluation import EvalResult, rollouts
+from sb3_latent.registration import register_env_packages, resolve_env_id
 from sb3_latent.zoo.algos import get_algo
 from sb3_latent.zoo.config import ConfigError
-from sb3_latent.zoo.runs import load_run, model_path, run_folder
+from sb3_latent.zoo.runs import load_run, model_path, read_yaml, run_folder
+
+
+def register_run_envs(run_dir: Path, gym_packages: Sequence[str] = ()) -> None:
+    """Register the envs a run's env id needs: ``gym_packages``, the run's saved ``gym_packages``
+    (``args.yml``), and its ``--env`` (module prefix, gymnasium-robotics); see :mod:`sb3_latent.registration`."""
+    saved = read_yaml(run_dir / "args.yml") if (run_dir / "args.yml").is_file() else {}
+    register_env_packages([*gym_packages, *(saved.get("gym_packages") or [])])
+    if saved.get("env"):
+        resolve_env_id(str(saved["env"]))
 
 
 def enjoy(
@@ -20,12 +33,18 @@ def enjoy(
     render: bool = False,
     record_video: str | None = None,
     device: str = "auto",
+    gym_packages: Sequence[str] = (),
 ) -> EvalResult:
-    """Roll out a trained agent in its env; print the returns and the normalized score; return an EvalResult."""
+    """Roll out a trained agent in its env; print the returns and the normalized score; return an EvalResult.
+
+    :param gym_packages: modules to import first, registering the envs they define (``--gym-packages``);
+        the run's own saved ones are imported too.
+    """
     spec = get_algo(algo)
     if n_episodes < 1:
         raise ConfigError(f"--n-episodes must be >= 1, got {n_episodes}.")
     run_dir = run_folder(log_folder, spec.name, dataset, exp_id)
+    register_run_envs(run_dir, gym_packages)
     env_kwargs = {}
     if record_video:
         env_kwargs["render_mode"] = "rgb_array"

@@ -24,6 +24,7 @@ from sb3_latent.atomic import atomic_write_text
 from sb3_latent.data import load
 from sb3_latent.evaluation import vec_env
 from sb3_latent.offline import latest_checkpoint, train_offline
+from sb3_latent.registration import register_env_packages, resolve_env_id
 from sb3_latent.zoo.algos import Algo, get_algo
 from sb3_latent.zoo.config import ConfigError, default_config_path, load_config_file, select_entry, to_yaml_value
 from sb3_latent.zoo.runs import (
@@ -61,6 +62,7 @@ class TrainArgs:
     resume: bool = False
     exp_id: int = 0
     keep_checkpoints: int | None = 3
+    gym_packages: list[str] = field(default_factory=list)
     verbose: int = 1
 
 
@@ -202,6 +204,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
             raw["n_timesteps"] = int(args.n_timesteps)
         # The run's own protocol: same seed, env and evaluation (evaluations.npz rows keep one width)
         args.seed, args.env = saved_args.get("seed", args.seed), saved_args.get("env")
+        args.gym_packages = list(saved_args.get("gym_packages") or args.gym_packages)
         args.eval_freq = int(saved_args.get("eval_freq", args.eval_freq))
         args.eval_episodes = int(saved_args.get("eval_episodes", args.eval_episodes))
         args.tensorboard_log = args.tensorboard_log or saved_args.get("tensorboard_log")
@@ -216,6 +219,10 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
 
     parsed = parse_hyperparams(hp)
     env_kwargs = dict(parsed.get("env_kwargs") or {})
+    if args.env:  # modules that register envs first (gymnasium-robotics, --gym-packages, MODULE:ENV_ID)
+        resolve_env_id(args.env, args.gym_packages)
+    else:
+        register_env_packages(args.gym_packages)
     data = load(args.dataset)
     base_env = data.make_env(env_id=args.env, **env_kwargs)
     env_name = args.env or (base_env.spec.id if base_env.spec is not None else "unknown")
