@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -21,6 +22,7 @@ from sb3_latent.analysis import (
     tail_weights,
 )
 from sb3_latent.benchmark import AlgoSpec, Cell, CellResult
+from sb3_latent.data import load
 from sb3_latent.zoo import training
 
 TINY_TD3 = {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"}
@@ -91,6 +93,25 @@ def test_q_error_stats():
 # ----------------------------------------------------------------------------------------------
 # Q-estimation error on trained runs
 # ----------------------------------------------------------------------------------------------
+def _rollout_by_hand(model, env, n_episodes, seed):
+    """What the agent saw, did and got, stepping ``env`` here (first reset seeded, as evaluations are)."""
+    episodes = []
+    for i in range(n_episodes):
+        obs, _ = env.reset(seed=seed if i == 0 else None)
+        observations, actions, rewards, done = [], [], [], False
+        while not done:
+            action, _ = model.predict(obs, deterministic=True)
+            observations.append(np.asarray(obs, dtype=np.float32))
+            actions.append(np.asarray(action, dtype=np.float32))
+            obs, reward, terminated, truncated, _ = env.step(action)
+            rewards.append(float(reward))
+            done = terminated or truncated
+        episodes.append(
+            SimpleNamespace(observations=np.stack(observations), actions=np.stack(actions), rewards=np.array(rewards))
+        )
+    return episodes
+
+
 def _hand_returns(episodes, gamma, scale=1.0):
     out = []
     for ep in episodes:
@@ -114,9 +135,13 @@ def test_q_error_of_td3_matches_a_hand_computation_on_the_recorded_rollout(runs)
     )
     np.testing.assert_allclose([ep.rewards.sum() for ep in episodes], evaluation.returns, rtol=1e-6)
     np.testing.assert_allclose(result.episode_returns, evaluation.returns, rtol=1e-6)
-    np.testing.assert_allclose(result.g, _hand_returns(episodes, 0.99), rtol=1e-6)
+    hand = _rollout_by_hand(loaded.model, loaded.env, 2, loaded.seed + 20_000)
+    for ep, mine in zip(episodes, hand, strict=True):
+        np.testing.assert_allclose(ep.observations, mine.observations, rtol=1e-6)
+        np.testing.assert_allclose(ep.actions, mine.actions, rtol=1e-6)
+    np.testing.assert_allclose(result.g, _hand_returns(hand, 0.99), rtol=1e-6)
     # Q of the recorded (env-unit) action is the critic's Q of the actor's own scaled action
-    obs = th.as_tensor(np.concatenate([ep.observations for ep in episodes]))
+    obs = th.as_tensor(np.concatenate([ep.observations for ep in hand]))
     with th.no_grad():
         q_actor = th.cat(loaded.model.critic(obs, loaded.model.actor(obs)), dim=1).T.numpy()
     np.testing.assert_allclose(result.q, q_actor, rtol=1e-4, atol=1e-4)
@@ -131,13 +156,24 @@ def test_q_error_of_dqs_compares_in_its_scaled_reward_units(runs):
     result = q_error(runs["dqs"], n_episodes=1, truncation="ignore", device="cpu", plot=False)
     loaded = load_run(runs["dqs"], device="cpu")
     assert result.reward_scale == pytest.approx(loaded.model.reward_scale_) and result.reward_scale != 1.0
-    episodes, _ = record_rollouts(loaded.model, loaded.env, 1, seed=loaded.seed + 20_000)
+    episodes = _rollout_by_hand(loaded.model, loaded.env, 1, loaded.seed + 20_000)
     np.testing.assert_allclose(result.g, _hand_returns(episodes, loaded.model.gamma, result.reward_scale), rtol=1e-6)
     assert result.q.shape == (2, 200) and np.isfinite(result.q).all()
     assert all(np.isfinite(v) for v in result.stats["min"].values())
-    np.testing.assert_allclose(result.q, critic_values(loaded.model, episodes[0].observations, episodes[0].actions))
-    target = critic_values(loaded.model, episodes[0].observations, episodes[0].actions, target=True)
-    assert target.shape == result.q.shape and not np.allclose(target, result.q)
+    # the twin critic by hand: z-scored observations (the dataset's statistics), actions scaled to [-1, 1]
+    data = load(loaded.dataset)
+    policy, space = loaded.model.policy, loaded.env.action_space
+    np.testing.assert_allclose(policy.obs_normalizer.mean.numpy(), data.obs_mean, rtol=1e-6)
+    np.testing.assert_allclose(policy.obs_normalizer.std.numpy(), data.obs_std, rtol=1e-6)
+    obs, actions = episodes[0].observations, episodes[0].actions
+    s = th.as_tensor((obs - data.obs_mean) / data.obs_std, dtype=th.float32)
+    a = th.as_tensor(2 * (actions - space.low) / (space.high - space.low) - 1, dtype=th.float32)
+    with th.no_grad():
+        q, q_target = (critic(s, a)[..., 0].numpy() for critic in (loaded.model.critic, loaded.model.critic_target))
+    np.testing.assert_allclose(result.q, q, rtol=1e-4, atol=1e-4)
+    target = critic_values(loaded.model, obs, actions, target=True)
+    np.testing.assert_allclose(target, q_target, rtol=1e-4, atol=1e-4)
+    assert not np.allclose(q_target, q)
 
 
 def test_q_error_of_plas_judges_latent_actions_and_drops_truncated_tails(runs):
@@ -149,7 +185,7 @@ def test_q_error_of_plas_judges_latent_actions_and_drops_truncated_tails(runs):
     # gamma 0.9: steps with 0.9^(200 - t) <= 0.01 are kept, i.e. t <= 156
     result = q_error(runs["plas_p"], n_episodes=1, gamma=0.9, device="cpu", write=False, plot=False)
     assert result.n_steps == 200 and result.n_steps_used == 157 and result.q.shape == (2, 157)
-    episodes, _ = record_rollouts(loaded.model, loaded.env, 1, seed=loaded.seed + 20_000)
+    episodes = _rollout_by_hand(loaded.model, loaded.env, 1, loaded.seed + 20_000)
     np.testing.assert_allclose(result.g, _hand_returns(episodes, 0.9)[:157], rtol=1e-6)
     # the recorded actions are latents: the critic decodes them, as it decodes the actor's output
     obs = th.as_tensor(episodes[0].observations[:157])
@@ -322,7 +358,7 @@ def test_candidates_are_set_on_the_loaded_policy_and_cached(runs, monkeypatch):
 
 def test_dqs_tn_command_on_a_local_ray(pendulum_id, tmp_path):
     """End to end: two T variants trained on Ray (num_cpus=2), evaluated with two N each, tables written."""
-    pytest.importorskip("ray")
+    pytest.importorskip("ray", reason="needs the distributed extra: pip install 'sb3-latent[distributed]'")
     from sb3_latent.cli import main
 
     hyperparams = [f"{k}:{v}" for k, v in TINY_DQS.items()]

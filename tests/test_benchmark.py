@@ -64,7 +64,7 @@ def test_a_labelled_variant_parses_and_lives_in_its_own_folder(tmp_path):
 
 
 def test_grid_on_local_ray_isolates_a_failing_cell_and_skips_finished_ones(pendulum_id, tmp_path):
-    pytest.importorskip("ray")
+    pytest.importorskip("ray", reason="needs the distributed extra: pip install 'sb3-latent[distributed]'")
     from sb3_latent.benchmark import run_grid
 
     algos = ["bc", "broken=bc:no_such_hyperparameter=1"]

@@ -1,5 +1,7 @@
 """DQS / Diffusion-QL / Diffusion-BC (sb3_latent.dqs) on tiny nets and a contextual bandit."""
 
+import copy
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ from stable_baselines3.common.logger import Logger
 
 from sb3_latent.data import OfflineData
 from sb3_latent.dqs import DQS, CriticDivergenceError, DiffusionBC, DiffusionPolicy, DiffusionQL
+from sb3_latent.models.diffusion import GaussianDiffusion
 
 TINY = {"net_arch": [32, 32], "critic_net_arch": [32, 32]}
 
@@ -361,6 +364,118 @@ def test_max_q_backup_runs(data):
     )
     model.train(2, batch_size=16)
     assert np.isfinite(model.logger.name_to_value["train/q_loss"])
+
+
+def bootstrapped_bandit_data(n=512, seed=1):
+    """The bandit with a successor context and two thirds of the steps not terminal (a third truncated)."""
+    rng = np.random.default_rng(seed)
+    data = bandit_data(n, seed)
+    kind = rng.integers(0, 3, n)  # 0 terminated, 1 truncated, 2 neither
+    return OfflineData.from_arrays(
+        data.observations,
+        data.actions,
+        data.rewards,
+        rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        kind == 0,
+        kind == 1,
+        Bandit.observation_space,
+        Bandit.action_space,
+    )
+
+
+@pytest.mark.parametrize("max_q_backup", [False, True])
+def test_critic_regresses_to_the_ema_chain_target(max_q_backup):
+    """One update on a fixed batch: each critic regresses to ``r' + gamma (1 - d) V'(s')``, rebuilt by hand.
+
+    ``r' = r * reward_scale + reward_shift``; ``V'(s') = min_i Q'_i(s', a')`` with a' one draw of the
+    EMA denoiser's full chain at the z-scored s'; with the max-Q backup (Diffusion-QL)
+    ``V'(s') = min_i max_j Q'_i(s', a'_j)`` over ``n_backup_samples`` draws.
+    """
+    data = bootstrapped_bandit_data()
+    k = 4
+    model = attach(
+        DQS(
+            "DiffusionPolicy",
+            Bandit(),
+            dataset=data,
+            gamma=0.9,
+            reward_scale=2.0,
+            reward_shift=-0.5,
+            max_q_backup=max_q_backup,
+            n_backup_samples=k,
+            n_action_candidates=2,
+            ema_start=10**6,
+            policy_kwargs=TINY,
+            seed=0,
+        ),
+        data,
+    )
+    th.manual_seed(0)
+    batch = model.replay_buffer.sample(64)
+    assert 10 < int((batch.dones == 0).sum()) < 54  # bootstrapped and terminal rows
+    model.replay_buffer.sample = lambda *args, **kwargs: batch
+    with th.no_grad():  # EMA denoiser and target critics unlike the online nets, as after some training
+        for p in (*model.ema_actor.parameters(), *model.critic_target.parameters()):
+            p.add_(0.3 * th.randn_like(p))
+        if max_q_backup:  # Q'_2(s, a) = Q'_1(s, -a): the twins cross, so min-of-max and max-of-min differ
+            target_critic = model.critic_target
+            for p in (*target_critic.weights, *target_critic.biases, *target_critic.ln_weights, *target_critic.ln_biases):
+                p[1] = p[0]
+            target_critic.weights[0][1, :, 2:] *= -1  # inputs: (s, a), 2 + 2
+    # the networks as the update sees them (it moves them afterwards)
+    ema_actor, critic, critic_target = (copy.deepcopy(m) for m in (model.ema_actor, model.critic, model.critic_target))
+
+    draws, sample = [], model.diffusion.sample
+
+    def spy_sample(eps_model, s, *args, **kwargs):
+        state = th.get_rng_state()
+        out = sample(eps_model, s, *args, **kwargs)
+        draws.append((eps_model, s.detach().clone(), args, kwargs, state, out.detach().clone()))
+        return out
+
+    model.diffusion.sample = spy_sample
+    targets = []
+
+    def on_critic(module, args, q):  # y = q - (B / 2) dL/dq for L = sum_i mean_b (q_ib - y_b)^2
+        if q.requires_grad and th.equal(args[1], batch.actions):
+            q.register_hook(lambda grad: targets.append(q.detach() - grad * q.shape[1] / 2))
+
+    model.critic.register_forward_hook(on_critic)
+    model.train(1, batch_size=64)
+
+    # The one full chain drawn in the update (q_guidance "late" draws no other) is the EMA denoiser's at z-scored s'
+    assert len(draws) == 1
+    eps_model, s_next, args, kwargs, state, a_next = draws[0]
+    assert eps_model is model.ema_actor
+    mean, std = data.obs_mean, data.obs_std
+    th.testing.assert_close(s_next, (batch.next_observations - th.as_tensor(mean)) / th.as_tensor(std))
+    th.set_rng_state(state)  # the same draw from a fresh sampler: initial noise N(0, I), no other settings
+    fresh = GaussianDiffusion(model.policy.n_diffusion_steps, model.policy.schedule)
+    with th.no_grad():
+        redrawn = fresh.sample(ema_actor, s_next, n_candidates=k if max_q_backup else None)
+    th.testing.assert_close(a_next, redrawn)
+    assert a_next.shape == ((64, k, 2) if max_q_backup else (64, 2))
+
+    def target(critic):
+        with th.no_grad():
+            if max_q_backup:  # (draws, critics, B, 1): max over the draws per critic, then min over the critics
+                q = th.stack([critic(s_next, a_next[:, j]) for j in range(k)])
+                v = q.amax(dim=0).amin(dim=0)
+            else:
+                v = critic(s_next, a_next).amin(dim=0)
+            return (batch.rewards * 2.0 - 0.5) + (1 - batch.dones) * 0.9 * v
+
+    expected = target(critic_target)
+    assert (target(critic) - expected).abs().max() > 1e-3  # tells the target critics from the online ones
+    if max_q_backup:  # and min-over-critics-of-max from max-of-min
+        q = th.stack([critic_target(s_next, a_next[:, j]) for j in range(k)]).detach()
+        swapped = (batch.rewards * 2.0 - 0.5) + (1 - batch.dones) * 0.9 * q.amin(dim=1).amax(dim=0)
+        assert (swapped - expected).abs().max() > 1e-3
+    assert len(targets) == 1  # the critic's call on the dataset's actions
+    y = targets[0]
+    assert y.shape == (2, 64, 1)
+    for i in range(2):
+        th.testing.assert_close(y[i], expected, atol=1e-4, rtol=1e-5)
 
 
 # -- behaviour --------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ import pytest
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import TD3
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import ContinuousCritic
 
 from sb3_latent.bc import BC
@@ -88,6 +89,25 @@ def cvae_path(data, tmp_path_factory) -> str:
 @pytest.fixture(scope="module")
 def test_obs() -> np.ndarray:
     return np.random.default_rng(1).uniform(-1, 1, (200, 2)).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def bootstrapped_data(data) -> OfflineData:
+    """The bandit's transitions with two thirds not terminal (a third truncated): the critic target bootstraps.
+
+    The learning tests keep :func:`data`, where every step terminates and Q(s, a) = r.
+    """
+    kind = np.random.default_rng(2).integers(0, 3, len(data))  # 0 terminated, 1 truncated, 2 neither
+    return OfflineData.from_arrays(
+        data.observations,
+        data.actions,
+        data.rewards,
+        data.next_observations,
+        kind == 0,
+        kind == 1,
+        Bandit.observation_space,
+        Bandit.action_space,
+    )
 
 
 def _decoded(env: LatentActionWrapper, model, obs: np.ndarray) -> np.ndarray:
@@ -174,6 +194,64 @@ def test_plas_defaults(cvae_path):
     assert model.learning_rate == 1e-3 and model.actor.optimizer.lr_scale == 0.1
     with pytest.raises(TypeError, match="critic_input='decoded'"):
         PLAS(LatentTD3Policy, env, policy_kwargs={"critic_input": "latent"})
+
+
+def _spy_regression_targets(forward):
+    """Wrap a critic forward so every Q output records what the MSE loss regresses it to.
+
+    With ``L = mean_b (q_b - y_b)^2`` (summed over the critics), ``dL/dq_b = 2 (q_b - y_b) / B``,
+    so ``y = q - (B / 2) dL/dq``: the target the update actually used, read from its gradient.
+    """
+    targets: list[th.Tensor] = []
+
+    def spy(obs, actions):
+        qs = forward(obs, actions)
+        for q in qs:
+            q.register_hook(lambda grad, q=q: targets.append(q.detach() - grad * q.shape[0] / 2))
+        return qs
+
+    return spy, targets
+
+
+@pytest.mark.parametrize("lmbda", [0.75, 0.3])
+def test_critic_regresses_to_the_lambda_mixed_twin_target(bootstrapped_data, cvae_path, lmbda):
+    """One PLAS update on a fixed batch: each critic regresses to
+    ``r + gamma (1 - d) [lmbda min_i Q'_i + (1 - lmbda) max_i Q'_i](s', D(s', pi'(s')))``, by hand."""
+    env = LatentActionWrapper(Bandit(), cvae_path)
+    model = PLAS(LatentTD3Policy, env, lmbda=lmbda, gamma=0.9, policy_kwargs=env.policy_kwargs(**SMALL), seed=0)
+    buffer = env.latent_buffer(bootstrapped_data, device="cpu")
+    th.manual_seed(0)
+    batch = buffer.sample(64)
+    assert 10 < int((batch.dones == 0).sum()) < 54  # bootstrapped and terminal rows
+    buffer.sample = lambda *args, **kwargs: batch
+    model.replay_buffer = buffer
+    model.set_logger(Logger(None, []))
+    with th.no_grad():  # targets unlike the online nets, as after some training
+        for p in (*model.critic_target.parameters(), *model.actor_target.parameters()):
+            p.add_(0.3 * th.randn_like(p))
+
+    def target(actor, critic, mix):
+        with th.no_grad():
+            s2 = batch.next_observations
+            a2 = env.cvae.decode(s2, actor(s2) * env.max_latent_action)  # the decoder, not the critic's
+            q = th.cat([q_net(th.cat([s2, a2], dim=1)) for q_net in critic.q_networks], dim=1)
+            v = mix * q.min(dim=1, keepdim=True).values + (1 - mix) * q.max(dim=1, keepdim=True).values
+            return batch.rewards + (1 - batch.dones) * 0.9 * v
+
+    expected = target(model.actor_target, model.critic_target, lmbda)
+    # the check can tell apart the online networks and another mix of the twins
+    for other in (
+        target(model.actor, model.critic_target, lmbda),
+        target(model.actor_target, model.critic, lmbda),
+        target(model.actor_target, model.critic_target, 1.0),
+        target(model.actor_target, model.critic_target, 1 - lmbda),
+    ):
+        assert (other - expected).abs().max() > 1e-3
+    model.critic.forward_env_actions, targets = _spy_regression_targets(model.critic.forward_env_actions)
+    model.train(gradient_steps=1, batch_size=64)
+    assert len(targets) == 2  # one per critic, both on the dataset's actions
+    for y in targets:
+        th.testing.assert_close(y, expected, atol=1e-5, rtol=1e-5)
 
 
 def test_plas_needs_the_real_actions(data, cvae_path):

@@ -7,6 +7,7 @@ import csv
 import functools
 import json
 import os
+import re
 import signal
 import tempfile
 from pathlib import Path
@@ -216,13 +217,7 @@ def test_harmless_rl_zoo_values_are_dropped():
 
 
 def test_algo_names():
-    assert [get_algo(n).name for n in ("PLAS", "sac", "ddpg", "tqc", "crossq")] == [
-        "plas",
-        "sac",
-        "ddpg",
-        "tqc",
-        "crossq",
-    ]
+    assert [get_algo(n).name for n in ("PLAS", "sac", "ddpg")] == ["plas", "sac", "ddpg"]
     with pytest.raises(
         ConfigError,
         match=r"unknown algorithm\. Accepted: plas, plas_p, dqs, diffusion_ql, diffusion_bc, bc, td3",
@@ -232,6 +227,12 @@ def test_algo_names():
         get_algo("ppo")
     with pytest.raises(ConfigError, match="needs Discrete actions"):
         get_algo("dqn")
+
+
+def test_sb3_contrib_algorithms_by_name():
+    pytest.importorskip("sb3_contrib", reason="needs sb3-contrib, which the zoo extra brings: pip install 'sb3-latent[zoo]'")
+    assert [get_algo(n).name for n in ("tqc", "TQC", "crossq")] == ["tqc", "tqc", "crossq"]
+    assert get_algo("tqc").module == "sb3_contrib"
 
 
 # ----------------------------------------------------------------------------------------------
@@ -554,15 +555,162 @@ def test_plas_p_carries_phi(pendulum_id, tmp_path):
     assert env.phi == 0.3 and env.action_space == model.action_space
 
 
-@pytest.mark.parametrize("algo", ["dqs", "diffusion_bc"])
-def test_diffusion_algorithms_train(algo, pendulum_id, tmp_path):
-    summary = _train(tmp_path, algo, pendulum_id, n=10, eval_freq=5)
-    assert summary["n_timesteps"] == 10 and summary["final_return"] is not None
+class SnapshotParams(BaseCallback):
+    """The policy's state dict when training starts (the initialisation), for a later comparison."""
+
+    def _on_training_start(self) -> None:
+        self.initial = {k: v.detach().clone() for k, v in self.model.policy.state_dict().items()}
+
+    def _on_step(self) -> bool:
+        return True
 
 
-def test_dict_observation_dataset(dict_id, tmp_path):
-    summary = _train(tmp_path, "plas", dict_id)  # no reference scores: returns only
-    assert summary["final_normalized_score"] is None and summary["final_return"] is not None
+def _train_from_snapshot(monkeypatch, *args, **kwargs):
+    """``_train``, returning the summary and the policy's parameters at initialisation."""
+    snapshot = SnapshotParams()
+    with monkeypatch.context() as mp:
+        mp.setattr(training, "_extra_callbacks", lambda spec: [snapshot])
+        summary = _train(*args, **kwargs)
+    return summary, snapshot.initial
+
+
+def _changed(initial, final, prefix):
+    """Whether any tensor of the state dict entries starting with ``prefix`` moved from its initial value."""
+    keys = [k for k in initial if k.startswith(prefix)]
+    assert keys, prefix
+    return any(not th.equal(initial[k], final[k]) for k in keys)
+
+
+def _check_evaluations(summary, schedule, n_episodes=1):
+    """``evaluations.npz`` has one row per scheduled evaluation, finite, and each row is what the model
+    saved at that step scores when evaluated again in the same order on an eval env seeded
+    ``seed + 10_000`` (training's convention: one env, seeded once, for every evaluation).
+
+    :return: the loaded run.
+    """
+    from sb3_latent.evaluation import evaluate, vec_env
+
+    run = Path(summary["run_dir"])
+    with np.load(run / "evaluations.npz") as ev:
+        saved = {k: ev[k] for k in ev.files}
+    assert saved["timesteps"].tolist() == schedule
+    assert saved["results"].shape == saved["ep_lengths"].shape == (len(schedule), n_episodes)
+    assert np.isfinite(saved["results"]).all() and (saved["ep_lengths"] > 0).all()
+    loaded = runs.load_run(run, device="cpu")
+    if loaded.score_fn is None:
+        assert "normalized_scores" not in saved
+    else:
+        np.testing.assert_allclose(saved["normalized_scores"], loaded.score_fn(saved["results"]), rtol=1e-6)
+        assert summary["final_normalized_score"] == pytest.approx(saved["normalized_scores"][-1].mean())
+    assert summary["final_return"] == pytest.approx(saved["results"][-1].mean())
+    spec = get_algo(loaded.algo)
+    eval_env = vec_env(loaded.env, loaded.seed + 10_000)
+    for step, returns, lengths in zip(schedule, saved["results"], saved["ep_lengths"], strict=True):
+        if step == schedule[-1]:
+            model = loaded.model  # final_model.zip
+        else:
+            path = run / "checkpoints" / f"rl_model_{step}_steps.zip"
+            model, _ = spec.load(path, sd.dataset_env(loaded.dataset), run, loaded.hyperparams, device="cpu")
+        again = evaluate(model, eval_env, n_episodes, True, loaded.score_fn)
+        np.testing.assert_allclose(again.returns, returns, rtol=1e-5, err_msg=f"step {step}")
+        np.testing.assert_array_equal(again.lengths, lengths)
+    return loaded
+
+
+@pytest.mark.parametrize("algo, candidates", [("dqs", 2), ("diffusion_bc", 2), ("diffusion_bc", 1)])
+def test_diffusion_algorithms_train(algo, candidates, pendulum_id, tmp_path, monkeypatch):
+    # ema_start 0: the EMA denoiser (the one that acts) moves within these 10 steps
+    hyperparams = {"ema_start": 0, "n_action_candidates": candidates}
+    summary, initial = _train_from_snapshot(
+        monkeypatch, tmp_path, algo, pendulum_id, n=10, eval_freq=5, hyperparams=hyperparams
+    )
+    assert summary["n_timesteps"] == 10
+    loaded = _check_evaluations(summary, [5, 10])
+    assert loaded.model.num_timesteps == 10 and loaded.model._n_updates == 10
+    final = loaded.model.policy.state_dict()
+    assert _changed(initial, final, "actor.") and _changed(initial, final, "ema_actor.")
+    # DQS trains its critics; Diffusion-BC (q_guidance none) only to choose among several candidates
+    assert loaded.model.train_critic == (algo == "dqs" or candidates > 1)
+    assert _changed(initial, final, "critic.") == loaded.model.train_critic
+    assert _changed(initial, final, "critic_target.") == loaded.model.train_critic
+    # the observation statistics are the dataset's, fixed while training
+    data = sd.load(pendulum_id)
+    for key, value in (("obs_normalizer.mean", data.obs_mean), ("obs_normalizer.std", data.obs_std)):
+        assert th.equal(initial[key], final[key])
+        np.testing.assert_allclose(final[key].numpy(), value, rtol=1e-6)
+
+
+def test_dict_observation_dataset(dict_id, tmp_path, monkeypatch):
+    summary, initial = _train_from_snapshot(monkeypatch, tmp_path, "plas", dict_id)  # no reference scores: returns only
+    assert summary["final_normalized_score"] is None and summary["best_normalized_score"] is None
+    loaded = _check_evaluations(summary, [10, 20])
+    final = loaded.model.policy.state_dict()
+    assert _changed(initial, final, "actor.") and _changed(initial, final, "critic.")
+    assert not _changed(initial, final, "latent_decoder.")  # the CVAE is frozen while the policy trains
+
+    # Dict observations, one and a batch: the deployable agent's actions lie in the raw env's action space
+    from sb3_latent.plas import load_plas_agent
+
+    agent = load_plas_agent(Path(summary["run_dir"]) / "agent")
+    raw_env = gym.make("sb3_latent_test/DictPoint-v0")
+    raw_env.observation_space.seed(0)
+    rows = [raw_env.reset(seed=i)[0] for i in range(4)] + [raw_env.observation_space.sample() for _ in range(4)]
+    actions = []
+    for obs in rows:
+        action, _ = agent.predict(obs)
+        assert action.shape == (2,) and raw_env.action_space.contains(action.astype(np.float32)), action
+        actions.append(action)
+    batch = {k: np.stack([r[k] for r in rows]) for k in ("achieved_goal", "desired_goal")}
+    batch["observation"] = {k: np.stack([r["observation"][k] for r in rows]) for k in rows[0]["observation"]}
+    batched, _ = agent.predict(batch)
+    np.testing.assert_allclose(batched, np.stack(actions), atol=1e-6)
+    # the model acts in the latent box of the run's wrapper, which decodes into the same space
+    flat = np.stack([spaces.flatten(raw_env.observation_space, r) for r in rows]).astype(np.float32)
+    latents, _ = loaded.model.predict(flat, deterministic=True)
+    assert all(loaded.env.action_space.contains(z) for z in latents)
+    loaded.env.reset(seed=0)
+    for obs, z, action in zip(flat, latents, actions, strict=True):
+        loaded.env._observe(obs)
+        decoded = loaded.env.decode(z)
+        assert raw_env.action_space.contains(decoded.astype(np.float32))
+        np.testing.assert_allclose(decoded, action, atol=1e-5)
+
+
+@pytest.mark.filterwarnings("ignore::tqdm.TqdmExperimentalWarning")
+def test_progress_bar_is_drawn(pendulum_id, tmp_path, capfd):
+    hyperparams = TINY["bc"]
+    summary = training.train(
+        algo="bc",
+        dataset=pendulum_id,
+        log_folder=str(tmp_path),
+        n_timesteps=12,
+        eval_freq=0,
+        eval_episodes=1,
+        device="cpu",
+        hyperparams=hyperparams,
+        no_progress=False,  # train_offline(progress_bar=True): SB3's ProgressBarCallback (tqdm + rich)
+        verbose=0,
+    )
+    out, err = capfd.readouterr()
+    assert summary["n_timesteps"] == 12
+    assert re.search(r"100%.*12/12", out + err), out + err
+
+
+def test_tensorboard_log_writes_the_run_scalars(pendulum_id, tmp_path):
+    pytest.importorskip("tensorboard", reason="needs the zoo extra: pip install 'sb3-latent[zoo]'")
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    summary = _train(tmp_path / "logs", "bc", pendulum_id, n=10, eval_freq=5, tensorboard_log=str(tmp_path / "tb"))
+    tb_dir = tmp_path / "tb" / "bc" / Path(summary["run_dir"]).name
+    assert list(tb_dir.glob("events.out.tfevents.*"))
+    events = EventAccumulator(str(tb_dir))
+    events.Reload()
+    scalars = events.Tags()["scalars"]
+    assert {"eval/mean_reward", "eval/normalized_score", "train/bc_loss"} <= set(scalars), scalars
+    evals = events.Scalars("eval/mean_reward")
+    assert [e.step for e in evals] == [5, 10]
+    with np.load(Path(summary["run_dir"]) / "evaluations.npz") as ev:
+        np.testing.assert_allclose([e.value for e in evals], ev["results"].mean(axis=1), rtol=1e-5)
 
 
 def test_env_override_must_match_the_dataset(pendulum_id, tmp_path):
@@ -582,6 +730,7 @@ class CountSteps(BaseCallback):
 
 
 def test_callback_key_uses_rl_zoo_syntax(pendulum_id, tmp_path):
+    pytest.importorskip("rl_zoo3", reason="needs the zoo extra: pip install 'sb3-latent[zoo]'")
     CountSteps.calls = 0
     _train(tmp_path, "bc", pendulum_id, n=12, hyperparams={"callback": "tests.test_zoo.CountSteps"})
     assert CountSteps.calls == 12
