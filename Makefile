@@ -33,7 +33,7 @@ $(VENV)/.installed: pyproject.toml $(VENV)/.torch
 	touch $@
 
 $(VENV)/.installed-dev: pyproject.toml $(VENV)/.torch
-	$(BIN)/pip install -e ".[dev,robotics,distributed,zoo]"
+	$(BIN)/pip install -e ".[dev,robotics,distributed,zoo,export,parquet]"
 	touch $@ $(VENV)/.installed
 
 install: $(VENV)/.installed

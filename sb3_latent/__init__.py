@@ -8,11 +8,12 @@ from sb3_latent._lazy import lazy_getattr  # noqa: E402
 _LAZY = {
     "data": "data",
     "evaluate": "evaluation",
+    "export": "export",
     "latest_checkpoint": "offline",
     "resume_offline": "offline",
     "train_offline": "offline",
 }
 
-__all__ = ["__version__", "data", "evaluate", "latest_checkpoint", "resume_offline", "train_offline"]
+__all__ = ["__version__", "data", "evaluate", "export", "latest_checkpoint", "resume_offline", "train_offline"]
 
 __getattr__ = lazy_getattr(__name__, _LAZY)

@@ -72,6 +72,7 @@ def test_train_flags_are_the_issue_contract():
         "--exp-id",
         "--keep-checkpoints",
         "--gym-packages",
+        "--no-env",
     }
     enjoy = {s for a in _subparsers()["enjoy"]._actions for s in a.option_strings}
     assert enjoy == {

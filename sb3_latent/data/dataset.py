@@ -19,6 +19,7 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_latent.data.errors import DatasetError
+from sb3_latent.data.no_env import NO_ENV_HINT, SpacesOnlyEnv
 from sb3_latent.data.scores import normalized_score
 from sb3_latent.data.spaces import flat_observation_space, flatten_batch, flatten_env, scale_action
 
@@ -156,15 +157,7 @@ class OfflineData:
         name = self.dataset_id or "the dataset"
         if len(self) == 0:
             raise DatasetError(f"{name} holds no transitions: record or download a non-empty dataset.")
-        for key in ("observations", "actions", "rewards", "next_observations"):
-            arr = getattr(self, key)
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                rows = np.unique(np.nonzero(bad)[0])
-                raise DatasetError(
-                    f"{name} has {bad.sum()} NaN/inf values in {key} (first at transition {rows[0]}, "
-                    f"{len(rows)} transitions affected). Clean or drop those episodes before training."
-                )
+        check_finite(name, {k: getattr(self, k) for k in ("observations", "actions", "rewards", "next_observations")})
         low, high = self.action_space.low, self.action_space.high
         tol = 1e-5 * np.maximum(1.0, np.abs(high - low))
         outside = (self.actions < low - tol) | (self.actions > high + tol)
@@ -259,6 +252,15 @@ class OfflineData:
             )
         return normalized_score(returns, self.ref_min_score, self.ref_max_score)  # type: ignore[arg-type]
 
+    @property
+    def has_env(self) -> bool:
+        """Whether the dataset records an env spec (one to evaluate on); False for imported logs."""
+        return self.env_spec is not None or self.eval_env_spec is not None
+
+    def spaces_env(self) -> gym.Env:
+        """A :class:`~sb3_latent.data.SpacesOnlyEnv` with this data's spaces: builds any SB3 model, never steps."""
+        return SpacesOnlyEnv(self.observation_space, self.action_space, self.observations[0], self.dataset_id)
+
     def make_env(self, eval_env: bool = True, env_id: str | None = None, **kwargs: Any) -> gym.Env:
         """The env to evaluate on: the dataset's eval env (or ``env_id``), Dict observations flattened.
 
@@ -290,6 +292,18 @@ class OfflineData:
         from sb3_latent.data.buffer import OfflineReplayBuffer
 
         return OfflineReplayBuffer.from_data(self, device=device, actions=actions, action_space=action_space)
+
+
+def check_finite(name: str, arrays: dict[str, np.ndarray], unit: str = "transition") -> None:
+    """Raise :class:`DatasetError` naming the first array of ``arrays`` (first axis: ``unit``s) with NaN/inf."""
+    for key, arr in arrays.items():
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            rows = np.unique(np.nonzero(bad)[0])
+            raise DatasetError(
+                f"{name} has {bad.sum()} NaN/inf values in {key} (first at {unit} {rows[0]}, "
+                f"{len(rows)} {unit}s affected). Clean or drop those episodes before training."
+            )
 
 
 def check_action_space(action_space: spaces.Space, dataset_id: str | None = None) -> None:
@@ -351,10 +365,7 @@ def env_for_data(
     if env_id is not None:
         env = gym.make(env_id, **kwargs)
     elif recorded is None:
-        raise DatasetError(
-            f"{dataset_id or 'This dataset'} records no environment; pass env_id=... (the Gymnasium id "
-            "of the env the data was recorded on)."
-        )
+        raise DatasetError(f"{dataset_id or 'This dataset'} records no environment; {NO_ENV_HINT}.")
     else:
         env = recorded(**kwargs)
     env = flatten_env(env)

@@ -107,6 +107,12 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     )
     add_gym_packages_argument(p)
     p.add_argument(
+        "--no-env",
+        action="store_true",
+        help="train from the dataset's spaces alone, without its env (no evaluation rollouts); "
+        "automatic for a dataset that records no env",
+    )
+    p.add_argument(
         "-conf",
         "--conf-file",
         default=None,
@@ -214,6 +220,7 @@ def _run_train(args: argparse.Namespace) -> int:
             exp_id=args.exp_id,
             keep_checkpoints=args.keep_checkpoints,
             gym_packages=list(args.gym_packages),
+            no_env=args.no_env,
         )
         train(train_args)
     except KeyboardInterrupt:

@@ -63,6 +63,7 @@ class TrainArgs:
     exp_id: int = 0
     keep_checkpoints: int | None = 3
     gym_packages: list[str] = field(default_factory=list)
+    no_env: bool = False
     verbose: int = 1
 
 
@@ -136,6 +137,7 @@ def _summary(
         "best_normalized_score": max(normalized) if normalized else None,
         "final_return": results[-1] if results else None,
         "best_return": max(results) if results else None,
+        "evaluation": "none (no env)" if args.no_env else "rollouts",
         "final_success_rate": successes[-1] if successes else None,
         "best_success_rate": max(successes) if successes else None,
         "gradient_steps_per_s": stats.get("gradient_steps_per_s"),
@@ -158,6 +160,32 @@ def _summary(
         **artifacts,
     }
     return summary
+
+
+def _finish_message(run_dir: Path, summary: dict[str, Any]) -> str:
+    """The run's last line: its final (and best) evaluation, whichever evaluation it had."""
+    if summary["final_return"] is None:
+        return f"Finished {run_dir} ({summary['n_timesteps']} gradient steps, no evaluation rollouts)."
+    text = f"Finished {run_dir}: final return {summary['final_return']:.1f}"
+    if summary["final_normalized_score"] is not None:
+        text += f", normalized score {summary['final_normalized_score']:.1f} (best {summary['best_normalized_score']:.1f})"
+    return text
+
+
+def _model_env(args: TrainArgs, data: Any, env_kwargs: dict[str, Any]) -> tuple[Any, str]:
+    """The env the model is built on and its name: the dataset's env, or its spaces alone (``--no-env``).
+
+    A dataset that records no env (``sb3-latent import``) trains with ``--no-env`` by itself.
+    """
+    if not args.no_env and args.env is None and not data.has_env:
+        print(f"{args.dataset} records no env: training with --no-env (no evaluation rollouts).")
+        args.no_env = True
+    if args.no_env:
+        if args.env is not None or env_kwargs:
+            raise ConfigError("--no-env trains without an env: drop --env and the env_kwargs key.")
+        return data.spaces_env(), "none (spaces only)"
+    env = data.make_env(env_id=args.env, **env_kwargs)
+    return env, args.env or (env.spec.id if env.spec is not None else "unknown")
 
 
 def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
@@ -204,6 +232,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
             raw["n_timesteps"] = int(args.n_timesteps)
         # The run's own protocol: same seed, env and evaluation (evaluations.npz rows keep one width)
         args.seed, args.env = saved_args.get("seed", args.seed), saved_args.get("env")
+        args.no_env = bool(saved_args.get("no_env", args.no_env))
         args.gym_packages = list(saved_args.get("gym_packages") or args.gym_packages)
         args.eval_freq = int(saved_args.get("eval_freq", args.eval_freq))
         args.eval_episodes = int(saved_args.get("eval_episodes", args.eval_episodes))
@@ -224,8 +253,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
     else:
         register_env_packages(args.gym_packages)
     data = load(args.dataset)
-    base_env = data.make_env(env_id=args.env, **env_kwargs)
-    env_name = args.env or (base_env.spec.id if base_env.spec is not None else "unknown")
+    base_env, env_name = _model_env(args, data, env_kwargs)
     if not args.resume:
         run_dir = new_run_dir(args.log_folder, algo.name, args.dataset)  # only once the config, the data and the env are known to be good
 
@@ -272,13 +300,13 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         tb_dir = Path(args.tensorboard_log) / algo.name / run_dir.name
     model.set_logger(make_logger(run_dir, args.verbose, tb_dir, keep_until=resumed_from))
 
-    eval_env = algo.wrap_env(data.make_env(env_id=args.env, **env_kwargs), run_dir, parsed)
+    eval_env = None if args.no_env else algo.wrap_env(data.make_env(env_id=args.env, **env_kwargs), run_dir, parsed)
     remaining = max(0, int(parsed["n_timesteps"]) - int(model.num_timesteps))
     train_offline(
         model,
         train_data,
         remaining,
-        eval_env=vec_env(eval_env, args.seed + 10_000),
+        eval_env=None if eval_env is None else vec_env(eval_env, args.seed + 10_000),
         eval_freq=max(args.eval_freq, 0),  # 0: only the final evaluation
         n_eval_episodes=args.eval_episodes,
         callback=_extra_callbacks(parsed.get("callback")),
@@ -301,13 +329,5 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
     )
     atomic_write_text(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
     if args.verbose:
-        score = summary["final_normalized_score"]
-        print(
-            f"Finished {run_dir}: final return {summary['final_return']:.1f}"
-            + (
-                f", normalized score {score:.1f} (best {summary['best_normalized_score']:.1f})"
-                if score is not None
-                else ""
-            )
-        )
+        print(_finish_message(run_dir, summary))
     return summary
