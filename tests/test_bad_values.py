@@ -68,6 +68,12 @@ BAD: dict[str, tuple[str, ...]] = {
     "target_update": ("hard",),
     "weight_decay": ("-0.01",),
     "q_divergence_bound": ("0",),
+    # TD3+BC, IQL
+    "alpha": ("-1",),
+    "expectile": ("0", "1", "1.5"),
+    "temperature": ("-1",),
+    "max_weight": ("0",),
+    "normalize_reward": ("'yes'",),
 }
 
 

@@ -27,6 +27,7 @@ A new algorithm gets all of them by adding one entry to ``ALGORITHMS``.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
@@ -45,8 +46,10 @@ from sb3_latent import train_offline
 from sb3_latent.bc import BC
 from sb3_latent.data import OfflineData
 from sb3_latent.dqs import DQS, DiffusionBC, DiffusionQL
+from sb3_latent.iql import IQL
 from sb3_latent.models.cvae import train_cvae
 from sb3_latent.plas import PLASAgent, load_plas_agent, make_plas, save_plas_agent
+from sb3_latent.td3bc import TD3BC
 
 SMALL = [32, 32]
 BATCH = 32
@@ -95,34 +98,29 @@ def _sb3(cls: type) -> Builder:
     return build
 
 
-def _bc(data, env, seed, cvae):
-    model = BC(
-        "MlpPolicy",
-        env,
-        dataset=data,
-        batch_size=BATCH,
-        seed=seed,
-        device="cpu",
-        policy_kwargs=data.normalization_policy_kwargs(net_arch=SMALL),
-    )
-    return Built(model, env, data)
+def _offline(cls: type, policy: str = "MlpPolicy", policy_kwargs: dict | None = None, **kwargs: Any) -> Builder:
+    """One of our OfflineAlgorithm subclasses, given the dataset; by default observations z-scored by the policy."""
 
-
-def _diffusion(cls: type) -> Builder:
     def build(data, env, seed, cvae):
         model = cls(
-            "DiffusionPolicy",
+            policy,
             env,
             dataset=data,
             batch_size=BATCH,
             seed=seed,
             device="cpu",
-            n_action_candidates=4,
-            policy_kwargs=dict(net_arch=SMALL, critic_net_arch=SMALL),
+            policy_kwargs=copy.deepcopy(policy_kwargs) or data.normalization_policy_kwargs(net_arch=SMALL),
+            **kwargs,
         )
         return Built(model, env, data)
 
     return build
+
+
+#: DQS and its presets z-score observations themselves
+DIFFUSION = dict(
+    policy="DiffusionPolicy", policy_kwargs=dict(net_arch=SMALL, critic_net_arch=SMALL), n_action_candidates=4
+)
 
 
 def _plas(variant: str, phi: float = 0.0) -> Builder:
@@ -153,13 +151,15 @@ class Algo:
 
 
 ALGORITHMS: dict[str, Algo] = {
-    "bc": Algo(_bc, learners=("actor",)),
+    "bc": Algo(_offline(BC), learners=("actor",)),
+    "td3bc": Algo(_offline(TD3BC)),
+    "iql": Algo(_offline(IQL), learners=("actor", "critic", "value")),
     "td3": Algo(_sb3(TD3)),
     "sac": Algo(_sb3(SAC)),
     "ddpg": Algo(_sb3(DDPG)),
-    "dqs": Algo(_diffusion(DQS)),
-    "diffusion_ql": Algo(_diffusion(DiffusionQL)),
-    "diffusion_bc": Algo(_diffusion(DiffusionBC)),
+    "dqs": Algo(_offline(DQS, **DIFFUSION)),
+    "diffusion_ql": Algo(_offline(DiffusionQL, **DIFFUSION)),
+    "diffusion_bc": Algo(_offline(DiffusionBC, **DIFFUSION)),
     "plas_stock": Algo(_plas("stock"), frozen=("latent_decoder.",)),
     "plas_reference": Algo(_plas("reference"), frozen=("latent_decoder.",)),
     "plas_latent_critic": Algo(_plas("latent_critic")),

@@ -38,7 +38,7 @@ from sb3_latent.zoo.config import (
 )
 
 CONFIG_DIR = config_dirs()[0]
-CONFIG_ALGOS = ("plas", "plas_p", "dqs", "diffusion_ql", "diffusion_bc", "bc", "td3")
+CONFIG_ALGOS = ("plas", "plas_p", "dqs", "diffusion_ql", "diffusion_bc", "bc", "td3", "td3bc", "iql")
 
 #: tiny networks and budgets per algorithm kind, so a whole run takes a second or two
 TINY = {

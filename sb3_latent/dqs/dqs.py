@@ -194,7 +194,9 @@ class DQS(OfflineAlgorithm):
         self.reward_scale = reward_scale
         self.reward_shift = reward_shift
         self.q_divergence_bound = q_divergence_bound
-        # Policy construction arguments live in policy_kwargs, so save/load rebuilds the same nets.
+        # Policy construction arguments live in policy_kwargs, so save/load rebuilds the same nets
+        # (a copy: the caller's dict is not changed)
+        self.policy_kwargs = dict(self.policy_kwargs)
         self.policy_kwargs.update(
             n_diffusion_steps=n_diffusion_steps,
             schedule=schedule,

@@ -6,7 +6,8 @@ Four kinds:
   ``crossq`` when installed), trained offline as they are: observations z-scored by a features
   extractor carrying the dataset's statistics (``data.normalization_policy_kwargs``), no replay
   buffer allocated (the dataset replaces it).
-- ``bc``: :class:`sb3_latent.bc.BC`.
+- ``bc``, ``td3bc``, ``iql``: :class:`sb3_latent.bc.BC`, :class:`sb3_latent.td3bc.TD3BC`,
+  :class:`sb3_latent.iql.IQL`, observations z-scored as for the SB3 algorithms.
 - ``dqs``, ``diffusion_ql``, ``diffusion_bc``: :class:`sb3_latent.dqs.DQS` and its presets, which
   normalise observations and rewards themselves from the dataset (``set_dataset``).
 - ``plas``, ``plas_p``: two stages from one config. A CVAE (``cvae_*`` keys), reused from
@@ -373,6 +374,10 @@ ALGOS: dict[str, Algo] = {
     "td3": SB3Algo(
         "td3", "stable_baselines3", "TD3", "plain stock TD3 trained offline (the failure baseline)"
     ),
+    "td3bc": OfflineAlgo(
+        "td3bc", "sb3_latent.td3bc", "TD3BC", "TD3+BC: TD3 plus a behaviour-cloning term (Fujimoto & Gu 2021)"
+    ),
+    "iql": OfflineAlgo("iql", "sb3_latent.iql", "IQL", "Implicit Q-Learning (Kostrikov, Nair & Levine 2022)"),
 }
 #: SB3 / sb3-contrib names accepted besides ALGOS (off-policy, Box actions)
 SB3_MODULES = ("stable_baselines3", "sb3_contrib")

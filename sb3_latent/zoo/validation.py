@@ -269,6 +269,7 @@ POLICY_KWARGS_RULES: dict[str, Rule] = {
     "optimizer_kwargs": nullable(MAPPING),
     "features_extractor_class": subclass(BaseFeaturesExtractor),
     "features_extractor_kwargs": nullable(MAPPING),
+    "dropout_rate": nullable(Number(low=0, high=1, high_open=True)),
 }
 
 #: key -> what it accepts, for every key of every ``--algo`` (``policy`` is narrowed per algorithm)
@@ -328,6 +329,12 @@ RULES: dict[str, Rule] = {
     "target_update": choice(*TARGET_UPDATES, None),
     "weight_decay": NON_NEGATIVE,
     "q_divergence_bound": nullable(POSITIVE),
+    # TD3+BC, IQL
+    "alpha": NON_NEGATIVE,
+    "expectile": Number(low=0, high=1, low_open=True, high_open=True),
+    "temperature": NON_NEGATIVE,
+    "max_weight": POSITIVE,
+    "normalize_reward": FLAG,
 }
 #: keys whose values no rule here checks, and who checks them instead
 FREE_FORM: dict[str, str] = {

@@ -1,0 +1,58 @@
+# TD3+BC (Fujimoto & Gu, NeurIPS 2021, https://arxiv.org/abs/2106.06860): TD3 whose actor loss is
+# -lambda * Q(s, pi(s)).mean() + MSE(pi(s), a), lambda = alpha / |Q|.mean(). Keys: sb3_latent.td3bc.TD3BC's
+# arguments. The paper's settings, the same on every dataset (its Table 1 uses alpha 2.5 throughout):
+# 256-256 actor and critics, Adam 3e-4, batch 256, target noise 0.2 clipped at 0.5, policy delay 2,
+# 1M steps; observations z-scored with the dataset's mean/std (normalize_observations, on by default).
+# Minari's mujoco/*-v0 datasets are Gymnasium v5 data, not D4RL's: scores do not compare with the paper's.
+
+default: &default
+  n_timesteps: !!float 1e6
+  policy: MlpPolicy
+  alpha: 2.5
+  learning_rate: !!float 3e-4
+  batch_size: 256
+  tau: 0.005
+  gamma: 0.99
+  policy_delay: 2
+  target_policy_noise: 0.2
+  target_noise_clip: 0.5
+  policy_kwargs: "dict(net_arch=[256, 256])"
+
+mujoco/halfcheetah/medium-v0: *default
+mujoco/halfcheetah/medium-replay-v0: *default
+mujoco/halfcheetah/expert-v0: *default
+mujoco/halfcheetah/simple-v0: *default
+mujoco/hopper/medium-v0: *default
+mujoco/hopper/medium-replay-v0: *default
+mujoco/hopper/expert-v0: *default
+mujoco/hopper/simple-v0: *default
+mujoco/walker2d/medium-v0: *default
+mujoco/walker2d/medium-replay-v0: *default
+mujoco/walker2d/expert-v0: *default
+mujoco/walker2d/simple-v0: *default
+D4RL/kitchen/complete-v2: *default
+D4RL/kitchen/partial-v2: *default
+D4RL/kitchen/mixed-v2: *default
+D4RL/pointmaze/umaze-v2: *default
+D4RL/pointmaze/umaze-dense-v2: *default
+D4RL/pointmaze/medium-v2: *default
+D4RL/pointmaze/medium-dense-v2: *default
+D4RL/pointmaze/large-v2: *default
+D4RL/pointmaze/large-dense-v2: *default
+D4RL/pointmaze/open-v2: *default
+D4RL/pointmaze/open-dense-v2: *default
+D4RL/antmaze/umaze-v1: *default
+D4RL/antmaze/umaze-diverse-v1: *default
+D4RL/antmaze/medium-play-v1: *default
+D4RL/antmaze/medium-diverse-v1: *default
+D4RL/antmaze/large-play-v1: *default
+D4RL/antmaze/large-diverse-v1: *default
+
+# The bundled dataset (60k transitions, medium-replay-like): a budget that runs on a laptop CPU.
+sb3-latent/hopper/mixed-v0:
+  <<: *default
+  n_timesteps: !!float 3e4
+
+# Datasets recorded by benchmarks/make_datasets.py (Hopper medium, HalfCheetah medium-replay-like), CPU budgets.
+bench/hopper/medium-v0: &bench {<<: *default, n_timesteps: !!float 3e4}
+bench/halfcheetah/mixed-v0: *bench
