@@ -151,3 +151,13 @@ def test_run_numbers_never_collide(tmp_path, monkeypatch):
     assert runs.new_run_dir(tmp_path, "bc", "d-v0").name == "d-v0_3"
     monkeypatch.setattr(runs, "run_ids", real)
     assert runs.new_run_dir(tmp_path, "bc", "d-v0").name == "d-v0_4"
+
+
+def test_a_run_killed_before_its_config_was_written_starts_again(pendulum_id, tmp_path):
+    from sb3_latent.zoo.training import train
+
+    empty = runs.new_run_dir(tmp_path, "bc", pendulum_id)  # what a kill right after the mkdir leaves
+    summary = train(algo="bc", dataset=pendulum_id, log_folder=str(tmp_path), n_timesteps=10, eval_freq=5,
+                    eval_episodes=1, resume=True, no_progress=True, verbose=0, device="cpu")  # fmt: skip
+    assert summary["run_dir"] == str(empty) and summary["n_timesteps"] == 10 and summary["resumed_from"] is None
+    assert runs.run_ids(tmp_path, "bc", pendulum_id) == [1]

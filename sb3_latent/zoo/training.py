@@ -207,12 +207,19 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
 
     resumed_from: int | None = None
     checkpoint = None
+    run_dir: Path | None = None
     if args.resume:
         run_dir = run_folder(args.log_folder, algo.name, args.dataset, args.exp_id)
         if (run_dir / SUMMARY_FILE).is_file():
             summary = json.loads((run_dir / SUMMARY_FILE).read_text())
             print(f"{run_dir} finished ({summary['n_timesteps']} gradient steps): nothing to resume.")
             return summary
+        if not ((run_dir / "args.yml").is_file() and (run_dir / "config.yml").is_file()):
+            # killed between creating the folder and writing its config: nothing to continue from
+            print(f"{run_dir} was stopped before its config was written: starting it from step 0.")
+            args.resume = False
+    if args.resume:
+        assert run_dir is not None
         saved_args = read_yaml(run_dir / "args.yml")
         raw = read_yaml(run_dir / "config.yml")
         if args.hyperparams or args.conf_file:
@@ -254,8 +261,8 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         register_env_packages(args.gym_packages)
     data = load(args.dataset)
     base_env, env_name = _model_env(args, data, env_kwargs)
-    if not args.resume:
-        run_dir = new_run_dir(args.log_folder, algo.name, args.dataset)  # only once the config, the data and the env are known to be good
+    if run_dir is None:  # only once the config, the data and the env are known to be good
+        run_dir = new_run_dir(args.log_folder, algo.name, args.dataset)
 
     if checkpoint is None:
         saved = {k: to_yaml_value(v) for k, v in hp.items()}
