@@ -7,8 +7,8 @@ import torch as th
 
 from sb3_latent.cli import main
 from sb3_latent.plas.pipeline import VARIANTS as PLAS_VARIANTS
-from sb3_latent.zoo.algos import algo_names, get_algo
 from sb3_latent.zoo.config import ConfigError, config_dirs, load_config_file
+from sb3_latent.zoo.registry import algo_names, get_algo
 from sb3_latent.zoo.validation import FREE_FORM, RULES, check_device
 
 #: key -> bad values as written after ``--hyperparams key:`` (each must be rejected, naming the key)

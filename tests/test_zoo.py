@@ -26,7 +26,6 @@ from torch import nn
 import sb3_latent.data as sd
 from sb3_latent.plas.cache import cvae_cache_key, cvae_settings
 from sb3_latent.zoo import plotting, rollout, runs, training
-from sb3_latent.zoo.algos import ALGOS, PLAS_KEYS, get_algo
 from sb3_latent.zoo.config import (
     ConfigError,
     config_dirs,
@@ -36,6 +35,8 @@ from sb3_latent.zoo.config import (
     select_entry,
     to_yaml_value,
 )
+from sb3_latent.zoo.keys import PLAS_KEYS
+from sb3_latent.zoo.registry import ALGOS, get_algo
 
 CONFIG_DIR = config_dirs()[0]
 CONFIG_ALGOS = ("plas", "plas_p", "dqs", "diffusion_ql", "diffusion_bc", "bc", "td3", "td3bc", "iql")

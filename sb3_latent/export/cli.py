@@ -45,8 +45,8 @@ def load_for_export(run_dir: Path, which: str = "final") -> tuple[Any, Any]:
     """(model or agent, env holding its latent wrapper or None) of a run folder or a PLAS ``agent/`` folder."""
     from sb3_latent.data import dataset_env
     from sb3_latent.plas.agent import AGENT_FILE, load_plas_agent
-    from sb3_latent.zoo.algos import get_algo
     from sb3_latent.zoo.config import ConfigError
+    from sb3_latent.zoo.registry import get_algo
     from sb3_latent.zoo.runs import BEST_MODEL, load_run
 
     if (run_dir / AGENT_FILE).is_file():

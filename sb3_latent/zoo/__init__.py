@@ -19,7 +19,7 @@ _LAZY = {
     "enjoy": "rollout",
     "plot_runs": "plotting",
     "load_run": "runs",
-    "get_algo": "algos",
+    "get_algo": "registry",
 }
 
 __getattr__ = lazy_getattr(__name__, _LAZY)

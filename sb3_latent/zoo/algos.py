@@ -31,7 +31,6 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_latent.data import OfflineData
 from sb3_latent.plas.agent import CVAE_FILE
-from sb3_latent.zoo.config import ConfigError
 from sb3_latent.zoo.keys import COMMON_KEYS, DATA_KEYS, HARMLESS_VALUES, PLAS_KEYS, REJECTED_KEYS
 from sb3_latent.zoo.validation import (
     AUTO_REWARD_SCALE,
@@ -341,86 +340,3 @@ class PLASAlgo(Algo):
     def save_artifacts(self, model: OffPolicyAlgorithm, env: gym.Env, run_dir: Path) -> dict[str, str]:
         env.save_agent(Path(run_dir) / "agent", model)  # type: ignore[attr-defined]
         return {"agent": "agent", "cvae": CVAE_FILE}
-
-
-# ----------------------------------------------------------------------------------------------
-# The registry
-# ----------------------------------------------------------------------------------------------
-ALGOS: dict[str, Algo] = {
-    "plas": PLASAlgo("plas", False, "PLAS: CVAE, then TD3 in its latent action space (Zhou et al. 2020)"),
-    "plas_p": PLASAlgo(
-        "plas_p", True, "PLAS with the perturbation layer (|delta| <= phi on the decoded action)"
-    ),
-    "dqs": OfflineAlgo(
-        "dqs", "sb3_latent.dqs", "DQS", "Diffusion-Q Synergy (Li et al. 2025)", "DiffusionPolicy", True
-    ),
-    "diffusion_ql": OfflineAlgo(
-        "diffusion_ql",
-        "sb3_latent.dqs",
-        "DiffusionQL",
-        "Diffusion-QL (Wang et al. 2023)",
-        "DiffusionPolicy",
-        True,
-    ),
-    "diffusion_bc": OfflineAlgo(
-        "diffusion_bc",
-        "sb3_latent.dqs",
-        "DiffusionBC",
-        "Diffusion-BC (DQS without Q guidance)",
-        "DiffusionPolicy",
-        True,
-    ),
-    "bc": OfflineAlgo("bc", "sb3_latent.bc", "BC", "behaviour cloning"),
-    "td3": SB3Algo(
-        "td3", "stable_baselines3", "TD3", "plain stock TD3 trained offline (the failure baseline)"
-    ),
-    "td3bc": OfflineAlgo(
-        "td3bc", "sb3_latent.td3bc", "TD3BC", "TD3+BC: TD3 plus a behaviour-cloning term (Fujimoto & Gu 2021)"
-    ),
-    "iql": OfflineAlgo("iql", "sb3_latent.iql", "IQL", "Implicit Q-Learning (Kostrikov, Nair & Levine 2022)"),
-}
-#: SB3 / sb3-contrib names accepted besides ALGOS (off-policy, Box actions)
-SB3_MODULES = ("stable_baselines3", "sb3_contrib")
-
-
-def _sb3_off_policy() -> dict[str, tuple[str, str]]:
-    found: dict[str, tuple[str, str]] = {}
-    for module_name in SB3_MODULES:
-        try:
-            module = importlib.import_module(module_name)
-        except ImportError:
-            continue
-        for class_name in getattr(module, "__all__", []):
-            cls = getattr(module, class_name, None)
-            if isinstance(cls, type) and issubclass(cls, OffPolicyAlgorithm):
-                found.setdefault(class_name.lower(), (module_name, class_name))
-    return found
-
-
-#: off-policy algorithms for discrete actions: sb3-latent's data layer needs Box actions
-DISCRETE_ONLY = {"dqn", "qrdqn"}
-
-
-def algo_names() -> list[str]:
-    """Every accepted ``--algo`` value."""
-    extra = [n for n in _sb3_off_policy() if n not in ALGOS and n not in DISCRETE_ONLY]
-    return [*ALGOS, *sorted(extra)]
-
-
-def get_algo(name: str) -> Algo:
-    """The registry entry of ``name``; a clear error naming the accepted ones otherwise."""
-    key = name.lower()
-    if key in ALGOS:
-        return ALGOS[key]
-    sb3 = _sb3_off_policy()
-    if key in sb3 and key not in DISCRETE_ONLY:
-        module, class_name = sb3[key]
-        return SB3Algo(key, module, class_name)
-    if key in DISCRETE_ONLY:
-        raise ConfigError(
-            f"--algo {name}: {name} needs Discrete actions, and sb3-latent's datasets have Box actions. "
-            f"Accepted: {', '.join(algo_names())}."
-        )
-    on_policy = {"ppo", "a2c", "trpo", "ars", "ppo_lstm", "recurrentppo", "maskableppo"}
-    why = " (an on-policy algorithm: it cannot learn from a fixed dataset)" if key in on_policy else ""
-    raise ConfigError(f"--algo {name}: unknown algorithm{why}. Accepted: {', '.join(algo_names())}.")

@@ -25,8 +25,8 @@ class ZooHelpFormatter(HelpFormatter):
 
 
 def _algo(value: str) -> str:
-    from sb3_latent.zoo.algos import get_algo
     from sb3_latent.zoo.config import ConfigError
+    from sb3_latent.zoo.registry import get_algo
 
     try:
         return get_algo(value).name

@@ -9,8 +9,8 @@ import gymnasium as gym
 
 from sb3_latent.evaluation import EvalResult, rollouts
 from sb3_latent.registration import register_env_packages, resolve_env_id
-from sb3_latent.zoo.algos import get_algo
 from sb3_latent.zoo.config import ConfigError
+from sb3_latent.zoo.registry import get_algo
 from sb3_latent.zoo.runs import load_run, model_path, read_yaml, run_folder
 
 

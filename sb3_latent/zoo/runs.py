@@ -27,8 +27,8 @@ from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, 
 from sb3_latent.atomic import atomic_write_text
 from sb3_latent.data import dataset_env, dataset_score_fn
 from sb3_latent.offline import latest_checkpoint
-from sb3_latent.zoo.algos import get_algo
 from sb3_latent.zoo.config import ConfigError, parse_value
+from sb3_latent.zoo.registry import get_algo
 
 SUMMARY_FILE = "summary.json"
 EVALUATIONS = "evaluations.npz"

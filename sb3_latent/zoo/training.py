@@ -25,8 +25,9 @@ from sb3_latent.data import load
 from sb3_latent.evaluation import vec_env
 from sb3_latent.offline import latest_checkpoint, train_offline
 from sb3_latent.registration import register_env_packages, resolve_env_id
-from sb3_latent.zoo.algos import Algo, get_algo
+from sb3_latent.zoo.algos import Algo
 from sb3_latent.zoo.config import ConfigError, default_config_path, load_config_file, select_entry, to_yaml_value
+from sb3_latent.zoo.registry import get_algo
 from sb3_latent.zoo.runs import (
     CHECKPOINT_DIR,
     CVAE_CACHE_DIR,
