@@ -49,9 +49,9 @@ ALGOS: dict[str, tuple[str, list[str]]] = {
 }
 #: label -> (gradient steps, checkpoint/eval interval): a run outlasts its kills (about 20 s of training per 1,000 steps of DQS)
 BUDGETS: dict[str, tuple[int, int]] = {
-    "bc": (30_000, 1_000), "td3": (12_000, 500), "sac": (8_000, 400), "ddpg": (12_000, 500),
+    "bc": (30_000, 1_000), "td3": (30_000, 1_000), "sac": (8_000, 400), "ddpg": (25_000, 1_000),
     "plas": (10_000, 500), "plas_reference": (10_000, 500), "plas_p": (10_000, 500),
-    "dqs": (3_000, 150), "diffusion_ql": (3_000, 150), "diffusion_bc": (3_000, 150),
+    "dqs": (4_000, 200), "diffusion_ql": (4_000, 200), "diffusion_bc": (6_000, 300),
 }  # fmt: skip
 #: the child's os.fsync: before a checkpoint's temporary file is renamed, mark it and wait to be killed
 HOLD_SAVE = """
@@ -93,6 +93,7 @@ def run_one(label: str, n: int, freq: int, kills: int, rng: random.Random, work:
     algo = ALGOS[label][0]
     run = log_dir / algo / "sb3-latent-hopper-mixed-v0_1"
     lost, corrupted, during_save, t0 = [], 0, 0, time.perf_counter()
+    failures: list[list[str]] = []
     for i in range(kills):
         hold = i % 4 == 3
         marker = work / f"{label}_{i}.saving"
@@ -105,7 +106,10 @@ def run_one(label: str, n: int, freq: int, kills: int, rng: random.Random, work:
         deadline = time.monotonic() + (120 if hold else rng.uniform(2.0, 10.0))
         while time.monotonic() < deadline and proc.poll() is None and not (hold and marker.exists()):
             time.sleep(0.05)
-        if proc.poll() is not None:  # finished before the kill: the run is done
+        if proc.poll() is not None:  # ended before the kill: done, or failed (then say why)
+            out = proc.communicate()[0]
+            if proc.returncode != 0:
+                failures.append(out.strip().splitlines()[-1:])
             break
         during_save += int(hold and marker.exists())
         reached = last_logged_step(run)
@@ -131,14 +135,14 @@ def run_one(label: str, n: int, freq: int, kills: int, rng: random.Random, work:
         "algo": label,
         "kills": len(lost),
         "during_save": during_save,
-        "recovered": final.returncode == 0 and summary.get("n_timesteps") == n,
+        "recovered": not failures and final.returncode == 0 and summary.get("n_timesteps") == n,
         "max_steps_lost": max(lost, default=0),
         "mean_steps_lost": float(np.mean(lost)) if lost else 0.0,
         "duplicated_evaluations": len(steps) - len(set(steps)),
         "missing_evaluations": len(set(expected) - set(steps)),
         "corrupted_files": corrupted,
         "wall_s": time.perf_counter() - t0,
-        "error": "" if final.returncode == 0 else final.stderr.strip().splitlines()[-1:],
+        "error": failures or ("" if final.returncode == 0 else final.stderr.strip().splitlines()[-1:]),
     }
 
 

@@ -73,6 +73,10 @@ def test_train_flags_are_the_issue_contract():
         "--keep-checkpoints",
         "--gym-packages",
         "--no-env",
+        "--ope",
+        "--ope-fraction",
+        "--ope-fqe-steps",
+        "--select-by",
     }
     enjoy = {s for a in _subparsers()["enjoy"]._actions for s in a.option_strings}
     assert enjoy == {

@@ -9,6 +9,9 @@
 - ``dqs-tn`` (DQS, Figures 2-3): the number of denoising steps T (a training setting: one grid
   variant per T) and of action candidates N (an inference setting: every trained model is
   evaluated with every N), as a T x N table of normalized score and per-step inference latency.
+- ``ope``: off-policy evaluation of finished runs, no rollouts (:mod:`sb3_latent.ope`): Fitted Q
+  Evaluation at held-out initial states, the critic's TD error and Q(s0), the action distance, for
+  the final model and each checkpoint, beside the scores the run's evaluations measured.
 
     sb3-latent analyze q-error logs/plas/sb3-latent-hopper-mixed-v0_* logs/td3/sb3-latent-hopper-mixed-v0_* \\
         --n-episodes 10 --out benchmarks/results/q_error
@@ -16,6 +19,7 @@
         --seeds 0 1 2 --n-timesteps 20000 -f logs/phi_sweep --out benchmarks/results/phi_sweep
     sb3-latent analyze dqs-tn --dataset sb3-latent/hopper/mixed-v0 --T 2 5 10 --N 1 10 50 \\
         --seeds 0 1 2 --n-timesteps 20000 -f logs/dqs_tn --out benchmarks/results/dqs_tn
+    sb3-latent analyze ope logs/plas/sb3-latent-hopper-mixed-v0_1 --checkpoints --out benchmarks/results/ope
 
 Every training run is an ordinary ``sb3-latent train`` run folder made by
 :func:`sb3_latent.benchmark.run_grid` (Ray, skip-if-done, failure isolation); run folders are
@@ -46,6 +50,7 @@ _MODULES = {
         "tn_markdown", "tn_specs", "tn_table", "write_tn_report",
     ],
     "tables": ["SweepReport"],
+    "ope": ["FQE_FITS", "ope_markdown", "ope_run", "selection_rows", "write_ope_report"],
     # names the analyses use, importable from here as before the split
     "sb3_latent.zoo.config": ["ConfigError"],
     "sb3_latent.zoo.runs": ["load_run"],

@@ -1,4 +1,4 @@
-"""``sb3-latent analyze q-error | phi-sweep | dqs-tn``: the parsers and the functions running them."""
+"""``sb3-latent analyze q-error | phi-sweep | dqs-tn | ope``: the parsers and the functions running them."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import argparse
 import time
 
 from sb3_latent import analysis
+from sb3_latent.analysis.ope import add_ope_parser
 from sb3_latent.analysis.phi import phi_sweep
 from sb3_latent.analysis.q_estimation import (
     Q_ERROR_JSON,
@@ -25,14 +26,14 @@ from sb3_latent.zoo.config import ConfigError
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
-    """Add the ``analyze`` sub-command, with its three analyses, to ``sub``."""
+    """Add the ``analyze`` sub-command, with its analyses, to ``sub``."""
     p = sub.add_parser(
         "analyze",
-        help="the papers' analyses: Q-estimation error, PLAS+P's phi, DQS's T and N",
+        help="the papers' analyses: Q-estimation error, PLAS+P's phi, DQS's T and N; off-policy evaluation",
         formatter_class=HelpFormatter,
         description=analysis.__doc__,
     )
-    analyses = p.add_subparsers(dest="analysis", required=True, metavar="{q-error,phi-sweep,dqs-tn}")
+    analyses = p.add_subparsers(dest="analysis", required=True, metavar="{q-error,phi-sweep,dqs-tn,ope}")
 
     q = analyses.add_parser(
         "q-error",
@@ -96,6 +97,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     tn.add_argument("--dataset", required=True, help="Minari dataset id")
     add_grid_flags(tn, "logs/dqs_tn", "benchmarks/results/dqs_tn")
     tn.set_defaults(func=_run_dqs_tn)
+    add_ope_parser(analyses)
 
 
 def _run_q_error(args: argparse.Namespace) -> int:

@@ -9,6 +9,7 @@ from sb3_latent.data.minari_io import (
     DEFAULT_DATASET,
     dataset_env,
     dataset_score_fn,
+    dataset_spaces_env,
     load,
     open_minari,
 )
@@ -29,6 +30,7 @@ __all__ = [
     "SpacesOnlyEnv",
     "dataset_env",
     "dataset_score_fn",
+    "dataset_spaces_env",
     "flat_observation_space",
     "flatten_batch",
     "from_arrays",

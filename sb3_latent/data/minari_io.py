@@ -107,6 +107,14 @@ def dataset_env(dataset_id: str, env_id: str | None = None, eval_env: bool = Tru
     )
 
 
+def dataset_spaces_env(dataset_id: str) -> gym.Env:
+    """A :class:`~sb3_latent.data.SpacesOnlyEnv` with a dataset's (flattened) spaces, without reading its episodes."""
+    from sb3_latent.data.no_env import SpacesOnlyEnv
+
+    dataset = _open_minari(dataset_id, download=False)
+    return SpacesOnlyEnv(flat_observation_space(dataset.observation_space), dataset.action_space, dataset_id=dataset_id)
+
+
 def dataset_score_fn(dataset_id: str) -> Callable[[float | np.ndarray], np.ndarray] | None:
     """Raw env returns -> normalized scores with the dataset's reference scores (read from its
     metadata, not its episodes), or None when it records none. See :func:`normalized_score`."""

@@ -43,11 +43,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def load_for_export(run_dir: Path, which: str = "final") -> tuple[Any, Any]:
     """(model or agent, env holding its latent wrapper or None) of a run folder or a PLAS ``agent/`` folder."""
-    from sb3_latent.data import dataset_env
     from sb3_latent.plas.agent import AGENT_FILE, load_plas_agent
     from sb3_latent.zoo.config import ConfigError
     from sb3_latent.zoo.registry import get_algo
-    from sb3_latent.zoo.runs import BEST_MODEL, load_run
+    from sb3_latent.zoo.runs import BEST_MODEL, load_run, run_env
 
     if (run_dir / AGENT_FILE).is_file():
         if which != "final":
@@ -59,7 +58,7 @@ def load_for_export(run_dir: Path, which: str = "final") -> tuple[Any, Any]:
     best = run_dir / BEST_MODEL
     if not best.is_file():
         raise ConfigError(f"{run_dir} has no {BEST_MODEL} (no evaluation yet): export the final model instead.")
-    env = dataset_env(run.dataset, run.saved_args.get("env"), **dict(run.hyperparams.get("env_kwargs") or {}))
+    env = run_env(run.saved_args, **dict(run.hyperparams.get("env_kwargs") or {}))
     return get_algo(run.algo).load(best, env, run_dir, run.hyperparams, device="cpu")
 
 

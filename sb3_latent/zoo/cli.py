@@ -113,6 +113,22 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         "automatic for a dataset that records no env",
     )
     p.add_argument(
+        "--ope",
+        action="store_true",
+        help="off-policy evaluation too: hold out --ope-fraction of the episodes, evaluate by FQE and the "
+        "critic's own signals every --eval-freq steps (always on with --no-env)",
+    )
+    p.add_argument("--ope-fraction", type=float, default=0.1, metavar="F", help="fraction of whole episodes held out")
+    p.add_argument(
+        "--ope-fqe-steps", type=_int_at_least(1), default=2_000, metavar="N", help="FQE gradient steps per evaluation"
+    )
+    p.add_argument(
+        "--select-by",
+        choices=("eval", "ope"),
+        default="eval",
+        help="what picks best_model.zip: evaluation rollouts, or OPE (FQE's value; the default with --no-env)",
+    )
+    p.add_argument(
         "-conf",
         "--conf-file",
         default=None,
@@ -221,6 +237,10 @@ def _run_train(args: argparse.Namespace) -> int:
             keep_checkpoints=args.keep_checkpoints,
             gym_packages=list(args.gym_packages),
             no_env=args.no_env,
+            ope=args.ope,
+            ope_fraction=args.ope_fraction,
+            ope_fqe_steps=args.ope_fqe_steps,
+            select_by=args.select_by,
         )
         train(train_args)
     except KeyboardInterrupt:

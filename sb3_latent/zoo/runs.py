@@ -25,7 +25,7 @@ import yaml
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, make_output_format
 
 from sb3_latent.atomic import atomic_write_text
-from sb3_latent.data import dataset_env, dataset_score_fn
+from sb3_latent.data import dataset_env, dataset_score_fn, dataset_spaces_env
 from sb3_latent.offline import latest_checkpoint
 from sb3_latent.zoo.config import ConfigError, parse_value
 from sb3_latent.zoo.registry import get_algo
@@ -172,6 +172,14 @@ class LoadedRun:
         return int(self.saved_args.get("seed", 0))
 
 
+def run_env(saved_args: dict[str, Any], **env_kwargs: Any) -> gym.Env:
+    """The env a run's model was built on, from its ``args.yml``: the dataset's (or ``--env``), or its spaces alone."""
+    dataset = str(saved_args["dataset"])
+    if saved_args.get("no_env"):
+        return dataset_spaces_env(dataset)
+    return dataset_env(dataset, saved_args.get("env"), **env_kwargs)
+
+
 def load_run(
     run_dir: str | Path,
     device: str = "auto",
@@ -192,7 +200,7 @@ def load_run(
     spec = get_algo(str(saved_args["algo"]))
     kwargs = {**dict(hp.get("env_kwargs") or {}), **(env_kwargs or {})}
     dataset = str(saved_args["dataset"])
-    env = dataset_env(dataset, saved_args.get("env"), **kwargs)
+    env = run_env(saved_args, **kwargs)
     if env_hook is not None:
         env = env_hook(env)
     model, env = spec.load(model_path(run), env, run, hp, device=device)

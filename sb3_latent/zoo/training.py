@@ -20,15 +20,18 @@ from typing import Any
 
 import numpy as np
 
-from sb3_latent.atomic import atomic_write_text
+from sb3_latent.atomic import atomic_copy, atomic_write_text, save_model
 from sb3_latent.data import load
 from sb3_latent.evaluation import vec_env
 from sb3_latent.offline import latest_checkpoint, train_offline
+from sb3_latent.ope.callback import OPE_BEST_MODEL
+from sb3_latent.ope.split import write_split
 from sb3_latent.registration import register_env_packages, resolve_env_id
 from sb3_latent.zoo.algos import Algo
 from sb3_latent.zoo.config import ConfigError, default_config_path, load_config_file, select_entry, to_yaml_value
 from sb3_latent.zoo.registry import get_algo
 from sb3_latent.zoo.runs import (
+    BEST_MODEL,
     CHECKPOINT_DIR,
     CVAE_CACHE_DIR,
     EVALUATIONS,
@@ -41,6 +44,7 @@ from sb3_latent.zoo.runs import (
     run_folder,
     write_yaml,
 )
+from sb3_latent.zoo.selection import SELECT_BY, ope_callback, ope_summary, split_for_ope
 
 
 @dataclass
@@ -65,6 +69,10 @@ class TrainArgs:
     keep_checkpoints: int | None = 3
     gym_packages: list[str] = field(default_factory=list)
     no_env: bool = False
+    ope: bool = False
+    ope_fraction: float = 0.1
+    ope_fqe_steps: int = 2_000
+    select_by: str = "eval"
     verbose: int = 1
 
 
@@ -138,7 +146,8 @@ def _summary(
         "best_normalized_score": max(normalized) if normalized else None,
         "final_return": results[-1] if results else None,
         "best_return": max(results) if results else None,
-        "evaluation": "none (no env)" if args.no_env else "rollouts",
+        "evaluation": ("ope" if args.no_env else "rollouts + ope") if args.ope else "rollouts",
+        "select_by": args.select_by,
         "final_success_rate": successes[-1] if successes else None,
         "best_success_rate": max(successes) if successes else None,
         "gradient_steps_per_s": stats.get("gradient_steps_per_s"),
@@ -166,11 +175,29 @@ def _summary(
 def _finish_message(run_dir: Path, summary: dict[str, Any]) -> str:
     """The run's last line: its final (and best) evaluation, whichever evaluation it had."""
     if summary["final_return"] is None:
-        return f"Finished {run_dir} ({summary['n_timesteps']} gradient steps, no evaluation rollouts)."
-    text = f"Finished {run_dir}: final return {summary['final_return']:.1f}"
-    if summary["final_normalized_score"] is not None:
-        text += f", normalized score {summary['final_normalized_score']:.1f} (best {summary['best_normalized_score']:.1f})"
-    return text
+        text = f"Finished {run_dir} ({summary['n_timesteps']} gradient steps, no evaluation rollouts)"
+    else:
+        text = f"Finished {run_dir}: final return {summary['final_return']:.1f}"
+        if summary["final_normalized_score"] is not None:
+            text += f", normalized score {summary['final_normalized_score']:.1f} (best {summary['best_normalized_score']:.1f})"
+    if summary.get("final_ope_fqe_return") is not None:
+        text += (f"; OPE (FQE) estimates the final policy's return at {summary['final_ope_fqe_return']:.1f}, "
+                 f"the best at step {summary['ope_best_timestep']}")  # fmt: skip
+    return text + "."
+
+
+def _check_selection(args: TrainArgs) -> None:
+    """Without an env, OPE is the evaluation and picks the best model; ``--select-by ope`` needs OPE on."""
+    if args.select_by not in SELECT_BY:
+        raise ConfigError(f"--select-by must be one of {', '.join(SELECT_BY)}, got {args.select_by!r}.")
+    if args.no_env:
+        args.ope, args.select_by = True, "ope"
+    elif args.select_by == "ope" and not args.ope:
+        args.ope = True
+    if args.ope and not 0 < args.ope_fraction < 1:
+        raise ConfigError(f"--ope-fraction must be in (0, 1), got {args.ope_fraction}.")
+    if args.ope and args.ope_fqe_steps < 1:
+        raise ConfigError(f"--ope-fqe-steps must be >= 1, got {args.ope_fqe_steps}.")
 
 
 def _model_env(args: TrainArgs, data: Any, env_kwargs: dict[str, Any]) -> tuple[Any, str]:
@@ -179,7 +206,7 @@ def _model_env(args: TrainArgs, data: Any, env_kwargs: dict[str, Any]) -> tuple[
     A dataset that records no env (``sb3-latent import``) trains with ``--no-env`` by itself.
     """
     if not args.no_env and args.env is None and not data.has_env:
-        print(f"{args.dataset} records no env: training with --no-env (no evaluation rollouts).")
+        print(f"{args.dataset} records no env: training with --no-env (evaluated by OPE, no rollouts).")
         args.no_env = True
     if args.no_env:
         if args.env is not None or env_kwargs:
@@ -241,6 +268,8 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         # The run's own protocol: same seed, env and evaluation (evaluations.npz rows keep one width)
         args.seed, args.env = saved_args.get("seed", args.seed), saved_args.get("env")
         args.no_env = bool(saved_args.get("no_env", args.no_env))
+        for key in ("ope", "ope_fraction", "ope_fqe_steps", "select_by"):  # the run's own evaluation protocol
+            setattr(args, key, saved_args.get(key, getattr(args, key)))
         args.gym_packages = list(saved_args.get("gym_packages") or args.gym_packages)
         args.eval_freq = int(saved_args.get("eval_freq", args.eval_freq))
         args.eval_episodes = int(saved_args.get("eval_episodes", args.eval_episodes))
@@ -262,8 +291,15 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         register_env_packages(args.gym_packages)
     data = load(args.dataset)
     base_env, env_name = _model_env(args, data, env_kwargs)
+    _check_selection(args)
+    validation = None
+    if args.ope:  # the model never sees the held-out episodes
+        train_split, validation, split_info = split_for_ope(data, run_dir if args.resume else None, args.ope_fraction,
+                                                            args.seed)  # fmt: skip
     if run_dir is None:  # only once the config, the data and the env are known to be good
         run_dir = new_run_dir(args.log_folder, algo.name, args.dataset)
+    if validation is not None:
+        write_split(run_dir, split_info)
 
     if checkpoint is None:
         saved = {k: to_yaml_value(v) for k, v in hp.items()}
@@ -283,7 +319,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         try:
             built = algo.build(
                 parsed,
-                data,
+                data if validation is None else train_split,
                 base_env,
                 device=args.device,
                 seed=args.seed,
@@ -300,7 +336,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         model_env = built.eval_env
     else:
         model, model_env = algo.load(checkpoint, base_env, run_dir, parsed, device=args.device)
-        train_data = algo.resume_data(model, data, model_env, parsed)
+        train_data = algo.resume_data(model, data if validation is None else train_split, model_env, parsed)
         resumed_from = int(model.num_timesteps)
 
     tb_dir = None
@@ -309,6 +345,14 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
     model.set_logger(make_logger(run_dir, args.verbose, tb_dir, keep_until=resumed_from))
 
     eval_env = None if args.no_env else algo.wrap_env(data.make_env(env_id=args.env, **env_kwargs), run_dir, parsed)
+    callbacks = _extra_callbacks(parsed.get("callback"))
+    ope = None
+    if validation is not None:
+        ope = ope_callback(algo, parsed, data, validation, run_dir, model_env, max(args.eval_freq, 0),
+                           args.ope_fqe_steps, args.verbose)  # fmt: skip
+        if resumed_from is not None:
+            ope.restore(resumed_from)
+        callbacks.append(ope)
     remaining = max(0, int(parsed["n_timesteps"]) - int(model.num_timesteps))
     train_offline(
         model,
@@ -317,24 +361,30 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         eval_env=None if eval_env is None else vec_env(eval_env, args.seed + 10_000),
         eval_freq=max(args.eval_freq, 0),  # 0: only the final evaluation
         n_eval_episodes=args.eval_episodes,
-        callback=_extra_callbacks(parsed.get("callback")),
+        callback=callbacks,
         progress_bar=progress,
         log_interval=args.eval_freq if 0 < args.eval_freq < 1000 else 1000,
         checkpoint_dir=run_dir / CHECKPOINT_DIR,
         checkpoint_freq=args.eval_freq if args.eval_freq > 0 else 10_000,
-        best_model_save_path=run_dir,
+        best_model_save_path=run_dir if args.select_by == "eval" else None,
         eval_log_path=run_dir,
         reset_num_timesteps=checkpoint is None,
         tb_log_name=run_dir.name,
         final_evaluation=True,
         keep_checkpoints=args.keep_checkpoints,
     )
-    model.save(run_dir / FINAL_MODEL)
+    if ope is not None:
+        ope.evaluate_now()  # the final model too (nothing when the last step was evaluated)
+        if args.select_by == "ope" and ope.best_timestep is not None:
+            atomic_copy(run_dir / OPE_BEST_MODEL, run_dir / BEST_MODEL)
+    save_model(model, run_dir / FINAL_MODEL)
     artifacts = algo.save_artifacts(model, model_env, run_dir)
     model.logger.close()
     summary = _summary(
         args, algo, model, env_name, run_dir, time.perf_counter() - start, info, artifacts, resumed_from
     )
+    if ope is not None:
+        summary.update(ope_summary(ope, run_dir))
     atomic_write_text(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
     if args.verbose:
         print(_finish_message(run_dir, summary))

@@ -1,0 +1,40 @@
+"""Off-policy evaluation (OPE): judge and select offline-trained models without a single rollout.
+
+- :func:`split_episodes`: a seeded training / validation split by whole episodes, whose ``info``
+  (``validation_episodes``, ``fraction``, ``seed``) is recorded in a run folder (:func:`write_split`,
+  ``ope_split.json``) and read back (:func:`read_split`).
+- :func:`fqe` / :class:`FQE`: Fitted Q Evaluation (Le, Voloshin and Yue 2019) of a deterministic
+  policy on logged transitions; the estimated discounted value and undiscounted return (and its
+  normalized score) of the held-out episodes' initial states, in env reward units.
+- :func:`policy_fn_of`: a model (SB3, PLAS in its latent wrapper, ``PLASAgent``) as a function of
+  observation batches returning env actions.
+- :class:`OffPolicyEvaluator`: FQE plus the cheap signals (the model critic's TD error and initial
+  Q on the validation split, the distance of its actions to the dataset's), warm-started FQE.
+- :class:`OffPolicyEvalCallback`: the same during training (``ope/*`` in the SB3 logger,
+  ``ope.npz`` / ``ope.json``, the OPE-best model). ``sb3-latent analyze ope`` judges finished runs.
+
+    train, validation, info = split_episodes(data, fraction=0.1, seed=0)
+    result = fqe(policy_fn_of(model), data, n_steps=20_000, gamma=0.99, eval_data=validation)
+    print(result.value, result.episode_return, result.normalized_score)
+"""
+
+from __future__ import annotations
+
+from sb3_latent._lazy import lazy_getattr
+
+_MODULES = {
+    "split": ["SPLIT_FILE", "episode_subset", "read_split", "split_episodes", "write_split"],
+    "fitted_q": ["AGGREGATES", "FQE", "FQECritic", "FQEResult", "default_horizon", "fqe"],
+    "policies": ["ModelPolicy", "PolicyFn", "latent_wrapper_of", "policy_fn_of"],
+    "signals": [
+        "SIGNALS", "OffPolicyEvaluator", "action_distance", "critic_reward_units", "critic_signals",
+        "initial_observations",
+    ],
+    "callback": ["LOGGED", "OPE_BEST_MODEL", "OPE_JSON", "OPE_NPZ", "OffPolicyEvalCallback"],
+}  # fmt: skip
+
+_LAZY = {name: module for module, names in _MODULES.items() for name in names}
+
+__all__ = sorted(_LAZY)
+
+__getattr__ = lazy_getattr(__name__, _LAZY)

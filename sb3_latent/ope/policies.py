@@ -1,0 +1,103 @@
+"""The evaluated policy as a function of observation batches: in the dataset's action units, and in the model's.
+
+Off-policy evaluation needs ``pi(s)`` for thousands of dataset observations at once, in the
+dataset's action space (FQE's critic and the action distance judge env actions), and, for the
+model's own critic, in the model's action space: PLAS acts in a CVAE's latent box, so its critic
+takes latents and decodes them inside (``LatentTD3Policy``), while the env gets ``D(s, z)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from sb3_latent.data import OfflineData
+from sb3_latent.data.spaces import unscale_action
+
+#: observations (B, obs_dim) float32, flat as the dataset stores them -> env actions (B, act_dim)
+PolicyFn = Callable[[np.ndarray], np.ndarray]
+
+
+def latent_wrapper_of(env: Any) -> Any:
+    """The :class:`~sb3_latent.plas.LatentActionWrapper` in ``env``'s wrapper chain (or a one-env VecEnv's), else None."""
+    from sb3_latent.plas.wrapper import LatentActionWrapper
+
+    envs = getattr(env, "envs", None)  # DummyVecEnv: look inside its (only) env
+    inner = envs[0] if envs else env
+    while inner is not None:
+        if isinstance(inner, LatentActionWrapper):
+            return inner
+        inner = inner.env if isinstance(inner, gym.Wrapper) else None
+    return None
+
+
+class ModelPolicy:
+    """An SB3 model's deterministic policy on observation batches; calling it gives env actions (a :data:`PolicyFn`).
+
+    For a model acting in a latent wrapper (PLAS, PLAS+P) ``model_actions`` are latents, and
+    ``__call__`` decodes them with the wrapper's decoder into the raw env's units, as
+    :meth:`sb3_latent.plas.PLASAgent.predict` does. Anything else with SB3's ``predict`` (a
+    ``PLASAgent`` included) acts in env units already.
+
+    :param model: the evaluated model (``predict(obs, deterministic=True)``).
+    :param env: the env the model acts in (PLAS: the ``LatentActionWrapper``); default the model's own env.
+    :param batch_size: observations per ``predict`` call.
+    """
+
+    def __init__(self, model: Any, env: Any = None, batch_size: int = 4096):
+        self.model, self.batch_size = model, int(batch_size)
+        get_env = getattr(model, "get_env", None)
+        self.wrapper = latent_wrapper_of(env) or (latent_wrapper_of(get_env()) if get_env is not None else None)
+        if self.wrapper is None and getattr(getattr(model, "policy", None), "latent_decoder", None) is not None:
+            raise ValueError(
+                "This model acts in a CVAE's latent space: pass env=... (its LatentActionWrapper, e.g. "
+                "sb3_latent.zoo.runs.load_run(run_dir).env) so its latents can be decoded into env actions."
+            )
+
+    def model_actions(self, observations: np.ndarray) -> np.ndarray:
+        """Deterministic actions in the model's action units (PLAS: latents), (B, model_act_dim) float32."""
+        obs = np.asarray(observations, dtype=np.float32).reshape(len(observations), -1)
+        out = [
+            np.asarray(self.model.predict(obs[i : i + self.batch_size], deterministic=True)[0], dtype=np.float32)
+            for i in range(0, len(obs), self.batch_size)
+        ]
+        return np.concatenate(out).reshape(len(obs), -1) if out else np.zeros((0, 0), np.float32)
+
+    def env_actions(self, observations: np.ndarray, model_actions: np.ndarray | None = None) -> np.ndarray:
+        """Env actions (B, act_dim) float32 in the dataset's units: ``model_actions`` decoded when latent."""
+        actions = self.model_actions(observations) if model_actions is None else model_actions
+        if self.wrapper is None:
+            return np.asarray(actions, dtype=np.float32)
+        import torch as th
+
+        decoder = self.wrapper.decoder
+        device = next(decoder.cvae.parameters()).device
+        obs = np.asarray(observations, dtype=np.float32).reshape(len(observations), -1)
+        out = []
+        with th.inference_mode():
+            for i in range(0, len(obs), self.batch_size):
+                s = th.as_tensor(obs[i : i + self.batch_size], device=device)
+                z = th.as_tensor(actions[i : i + self.batch_size], dtype=th.float32, device=device)
+                out.append(decoder(s, z).cpu().numpy())
+        return unscale_action(self.wrapper.env.action_space, np.concatenate(out)).astype(np.float32)
+
+    __call__ = env_actions
+
+    def dataset_actions(self, data: OfflineData) -> np.ndarray:
+        """The dataset's actions in the model's units (N, model_act_dim): PLAS's latent buffer actions, else as stored.
+
+        For a latent model they are the CVAE encoder means clipped to the box (residuals 0), what
+        :meth:`~sb3_latent.plas.LatentActionWrapper.latent_buffer` trains it on.
+        """
+        if self.wrapper is None:
+            return data.actions
+        buffer = self.wrapper.latent_buffer(data, device="cpu")
+        return unscale_action(self.wrapper.action_space, buffer.actions.reshape(len(data), -1)).astype(np.float32)
+
+
+def policy_fn_of(model: Any, env: Any = None, batch_size: int = 4096) -> ModelPolicy:
+    """``pi``: observations (B, obs_dim) -> env actions (B, act_dim) of ``model``'s deterministic policy (see :class:`ModelPolicy`)."""
+    return model if isinstance(model, ModelPolicy) else ModelPolicy(model, env, batch_size)

@@ -1,0 +1,79 @@
+"""From logged arrays to a deployed controller with no simulator: import -> train (--no-env, OPE) -> export.
+
+The whole path of issue 12 through the CLI, as the README's "From logs to a controller" shows it.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from sb3_latent.cli import main
+from sb3_latent.zoo.runs import load_run
+
+TINY = {"bc": [], "plas": ["cvae_n_timesteps:20", "cvae_hidden_sizes:[16]"], "dqs": ["n_action_candidates:2"]}
+
+
+def _plant_log(n_episodes: int = 10, length: int = 20, seed: int = 0) -> dict[str, np.ndarray]:
+    """A logged 'plant': 3-d state, 1-d action, reward -|s_0|; every episode cut by a time limit."""
+    rng = np.random.default_rng(seed)
+    n = n_episodes * length
+    obs = rng.normal(size=(n, 3)).astype(np.float32)
+    truncations = np.zeros(n, bool)
+    truncations[length - 1 :: length] = True
+    return dict(observations=obs, actions=rng.uniform(-1, 1, (n, 1)).astype(np.float32),
+                rewards=-np.abs(obs[:, 0]), terminations=np.zeros(n, bool), truncations=truncations)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def plant_id(minari_root, tmp_path_factory):
+    path = tmp_path_factory.mktemp("logs") / "plant.npz"
+    np.savez(path, **_plant_log())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["import", str(path), "--dataset", "plant/log/random-v0", "--action-low", "-1",
+                     "--action-high", "1", "--overwrite"]) == 0  # fmt: skip
+    return "plant/log/random-v0"
+
+
+@pytest.mark.parametrize("algo", sorted(TINY))
+def test_train_without_an_env_evaluates_and_selects_by_ope(plant_id, tmp_path, algo):
+    argv = ["train", "--algo", algo, "--dataset", plant_id, "--n-timesteps", "40", "--eval-freq", "20", "--no-progress",
+            "-f", str(tmp_path), "--ope-fqe-steps", "20", "--hyperparams", "batch_size:16", *TINY[algo]]  # fmt: skip
+    assert main(argv) == 0
+    run = next((tmp_path / algo).iterdir())
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["evaluation"] == "ope" and summary["select_by"] == "ope" and summary["final_return"] is None
+    assert np.isfinite(summary["final_ope_fqe_value"]) and summary["ope_best_timestep"] in (20, 40)
+    assert np.isfinite(summary["final_ope_action_distance"])
+    assert (summary["final_ope_td_error"] is None) == (algo == "bc")  # BC has no critic
+    ope = json.loads((run / "ope.json").read_text())
+    assert [e["timestep"] for e in ope["evaluations"]] == [20, 40] and ope["best_timestep"] == summary["ope_best_timestep"]
+    # the held-out episodes are recorded and were not trained on; the OPE-best model is best_model.zip
+    split = json.loads((run / "ope_split.json").read_text())
+    assert len(split["validation_episodes"]) == 1 and split["n_episodes"] == 10
+    assert (run / "best_model.zip").read_bytes() == (run / "ope_best_model.zip").read_bytes()
+    assert not (run / "evaluations.npz").exists()
+
+
+def test_the_trained_controller_exports_and_acts_without_torch(plant_id, tmp_path):
+    ort = pytest.importorskip("onnxruntime", reason="needs the export extra: pip install 'sb3-latent[export]'")
+    assert main(["train", "--algo", "plas", "--dataset", plant_id, "--n-timesteps", "20", "--eval-freq", "10",
+                 "--no-progress", "-f", str(tmp_path), "--ope-fqe-steps", "10", "--hyperparams", "batch_size:16",
+                 *TINY["plas"]]) == 0  # fmt: skip
+    run = next((tmp_path / "plas").iterdir())
+    assert main(["export", str(run), "--format", "onnx", "-o", str(tmp_path / "plant.onnx")]) == 0
+    session = ort.InferenceSession(str(tmp_path / "plant.onnx"))
+    obs = _plant_log(seed=1)["observations"][:8]
+    (actions,) = session.run(None, {session.get_inputs()[0].name: obs})
+    loaded = load_run(run, device="cpu")
+    expected = loaded.env.decode  # the wrapper's decoder, one observation at a time
+    for o, a in zip(obs, actions, strict=True):
+        loaded.env.reset()
+        loaded.env._observe(o)
+        z, _ = loaded.model.predict(o, deterministic=True)
+        np.testing.assert_allclose(a, expected(z), atol=1e-5)
+    assert actions.shape == (8, 1) and np.all(np.abs(actions) <= 1.0)
