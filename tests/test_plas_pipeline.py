@@ -66,3 +66,32 @@ def test_bad_arguments_say_what_to_do(data, tmp_path):
         make_plas(data, cache_dir=tmp_path, cvae_kwargs={"n_stepz": 5})
     with pytest.raises(ValueError, match="a trained cvae was given"):
         make_plas(data, cvae=tmp_path / "x.safetensors", cvae_kwargs=TINY_CVAE)
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.1])
+def test_precomputed_decoded_actions_give_the_same_critic_loss_and_gradients(data, tmp_path, phi):
+    """The stock critic's D(s, z) of buffer latents comes from the buffer, not a decoder pass.
+
+    Same values to float rounding (the buffer decodes in chunks of 65,536, the critic in batches),
+    so the same TD3 critic loss and gradients. (Whole training runs then differ by Adam's sign-like
+    first steps on near-zero gradients, which amplify 1e-7 differences: not compared.)
+    """
+    setup = make_plas(data, phi=phi, cache_dir=tmp_path, cvae_kwargs=TINY_CVAE, seed=0, device="cpu", **TINY_TD3)
+    critic, buffer = setup.model.critic, setup.buffer
+    obs, latents = buffer._tensors["observations"], buffer._tensors["actions"]
+    np.testing.assert_allclose(buffer._tensors["decoded_actions"].numpy(),
+                               critic.decoder.from_scaled(obs, latents).numpy(), atol=1e-6)  # fmt: skip
+    batch = buffer.sample(64)
+    assert batch.actions.decoded.shape == (64, data.action_space.shape[0])  # carried by the sampled latents
+    assert not hasattr(batch.actions.clone(), "decoded")  # an actor's (new) latents are decoded live
+
+    def loss_and_grads(actions):
+        critic.zero_grad()
+        loss = sum(((q - batch.rewards) ** 2).mean() for q in critic(batch.observations, actions))
+        loss.backward()
+        return loss.item(), [p.grad.clone() for p in critic.parameters()]
+
+    (loss_pre, grads_pre), (loss_live, grads_live) = loss_and_grads(batch.actions), loss_and_grads(batch.actions.clone())
+    assert loss_pre == pytest.approx(loss_live, rel=1e-6)
+    for g_pre, g_live in zip(grads_pre, grads_live, strict=True):
+        np.testing.assert_allclose(g_pre.numpy(), g_live.numpy(), rtol=1e-4, atol=1e-6)

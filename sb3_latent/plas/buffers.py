@@ -30,9 +30,16 @@ class LatentReplayBuffer(OfflineReplayBuffer):
     ``actions`` (what a stock TD3 reads) are the encoded dataset actions, scaled from the latent
     box to [-1, 1]; ``env_actions`` are the dataset's own actions scaled from the env's Box to
     [-1, 1], which :class:`PLAS`'s critic is trained on. Samples carry both.
+
+    ``decoded_actions`` (optional) are ``D(s, z)`` of the buffer's own latents, in [-1, 1]: the
+    decoder is frozen and the latents fixed, so they are constants of the buffer, computed once.
+    A sample's ``actions`` tensor carries them as its ``decoded`` attribute, which
+    :class:`~sb3_latent.plas.policies.DecodingCritic` uses instead of decoding again: a stock TD3's
+    critic loss then costs no decoder pass (latents from the actor are decoded as usual).
     """
 
     env_actions: np.ndarray | None = None
+    decoded_actions: np.ndarray | None = None
 
     @classmethod
     def from_latents(
@@ -51,11 +58,15 @@ class LatentReplayBuffer(OfflineReplayBuffer):
 
     def refresh_tensors(self) -> None:
         super().refresh_tensors()
-        if self.env_actions is not None:
-            self._tensors["env_actions"] = th.as_tensor(
-                self.env_actions.reshape(self.buffer_size, -1), device=self.device
-            )
+        for name in ("env_actions", "decoded_actions"):
+            array = getattr(self, name)
+            if array is not None:
+                self._tensors[name] = th.as_tensor(array.reshape(self.buffer_size, -1), device=self.device)
 
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> LatentReplayBufferSamples:  # type: ignore[override]
         """Uniformly sample ``batch_size`` transitions, ``env_actions`` too; tensors of shape (B, dim) on the device."""
-        return LatentReplayBufferSamples(**self._sample_tensors(batch_size, env))
+        tensors = self._sample_tensors(batch_size, env)
+        decoded = tensors.pop("decoded_actions", None)
+        if decoded is not None:
+            tensors["actions"].decoded = decoded  # read by DecodingCritic; any op on actions drops it
+        return LatentReplayBufferSamples(**tensors)

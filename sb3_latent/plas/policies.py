@@ -33,11 +33,16 @@ class DecodingCritic(ContinuousCritic):
         # Not registered as a submodule (see the class docstring); the policy registers it.
         object.__setattr__(self, "decoder", decoder)
 
+    def decode(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """``D(s, z)`` of scaled latents: precomputed for a latent buffer's own samples, else decoded now."""
+        decoded = getattr(actions, "decoded", None)
+        return self.decoder.from_scaled(obs, actions) if decoded is None else decoded
+
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
-        return super().forward(obs, self.decoder.from_scaled(obs, actions))
+        return super().forward(obs, self.decode(obs, actions))
 
     def q1_forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
-        return super().q1_forward(obs, self.decoder.from_scaled(obs, actions))
+        return super().q1_forward(obs, self.decode(obs, actions))
 
     def forward_env_actions(self, obs: th.Tensor, env_actions: th.Tensor) -> tuple[th.Tensor, ...]:
         """All Q values of env actions already scaled to [-1, 1] (e.g. the dataset's own actions)."""

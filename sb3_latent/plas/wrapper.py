@@ -167,7 +167,9 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
         Its ``actions`` are the dataset actions' encoder means mu(s, a), clipped to the latent box
         (residual components 0 when ``phi > 0``): what a stock TD3 on this env trains on. It also
-        keeps the dataset's own actions (``env_actions``), which :class:`PLAS`'s critic uses.
+        keeps the dataset's own actions (``env_actions``), which :class:`PLAS`'s critic uses, and
+        their decoded latents ``D(s, mu(s, a))`` (``decoded_actions``), computed here once, in
+        chunks on ``device``, for the stock critic.
         """
         device = get_device(device)
         encoder = self.cvae if device == self.device else copy.deepcopy(self.cvae).to(device)
@@ -186,7 +188,13 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             ).clamp(-self.max_latent_action, self.max_latent_action)
             if self.phi > 0:
                 latents = th.cat([latents, th.zeros_like(actions)], dim=1)
-        return LatentReplayBuffer.from_latents(data, latents.cpu().numpy(), self.action_space, device=device)
+            decoder = self.decoder if device == self.device else LatentActionDecoder(encoder, self.max_latent_action, self.phi)
+            decoded = th.cat([decoder(obs[i : i + chunk_size], latents[i : i + chunk_size])
+                              for i in range(0, obs.shape[0], chunk_size)])  # fmt: skip
+        buffer = LatentReplayBuffer.from_latents(data, latents.cpu().numpy(), self.action_space, device=device)
+        buffer.decoded_actions = decoded.cpu().numpy().reshape(len(data), 1, -1)
+        buffer.refresh_tensors()
+        return buffer
 
     def policy_kwargs(self, **kwargs: Any) -> dict[str, Any]:
         """``policy_kwargs`` for :class:`LatentTD3Policy` matching this wrapper (CVAE path and ``phi``)."""
