@@ -833,3 +833,14 @@ def test_plot_writes_a_png_of_learning_curves(pendulum_id, tmp_path):
 
 def test_registry_is_complete():
     assert set(CONFIG_ALGOS) <= set(ALGOS)
+
+
+def test_the_last_line_says_when_the_final_model_collapsed():
+    from sb3_latent.zoo.training import _finish_message
+
+    collapsed = _finish_message(Path("logs/r"), {"final_return": 19.9, "final_normalized_score": 0.1,
+                                                 "best_normalized_score": 14.7, "n_timesteps": 10})  # fmt: skip
+    assert "far below the best (14.7)" in collapsed and "best_model.zip" in collapsed
+    steady = _finish_message(Path("logs/r"), {"final_return": 19.9, "final_normalized_score": 14.0,
+                                              "best_normalized_score": 14.7, "n_timesteps": 10})  # fmt: skip
+    assert "far below" not in steady and steady.endswith("(best 14.7).")

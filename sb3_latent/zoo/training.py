@@ -180,6 +180,11 @@ def _finish_message(run_dir: Path, summary: dict[str, Any]) -> str:
         text = f"Finished {run_dir}: final return {summary['final_return']:.1f}"
         if summary["final_normalized_score"] is not None:
             text += f", normalized score {summary['final_normalized_score']:.1f} (best {summary['best_normalized_score']:.1f})"
+    best, final = summary.get("best_normalized_score"), summary.get("final_normalized_score")
+    if best is not None and final is not None and best - final >= 5.0 and final < 0.75 * best:
+        # offline policies can collapse late; the evaluation callback kept the best one
+        text += (f". The final evaluation is far below the best ({best:.1f}): {BEST_MODEL} holds the best "
+                 "model (`sb3-latent export RUN --model best` exports it)")  # fmt: skip
     if summary.get("final_ope_fqe_return") is not None:
         text += (f"; OPE (FQE) estimates the final policy's return at {summary['final_ope_fqe_return']:.1f}, "
                  f"the best at step {summary['ope_best_timestep']}")  # fmt: skip
