@@ -9,11 +9,12 @@ _LAZY = {
     "data": "data",
     "evaluate": "evaluation",
     "export": "export",
+    "finetune": "finetune",
     "latest_checkpoint": "offline",
     "resume_offline": "offline",
     "train_offline": "offline",
 }
 
-__all__ = ["__version__", "data", "evaluate", "export", "latest_checkpoint", "resume_offline", "train_offline"]
+__all__ = ["__version__", "data", "evaluate", "export", "finetune", "latest_checkpoint", "resume_offline", "train_offline"]
 
 __getattr__ = lazy_getattr(__name__, _LAZY)

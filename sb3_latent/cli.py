@@ -17,6 +17,7 @@ from sb3_latent.benchmark.cli import add_parser as add_benchmark_parser
 from sb3_latent.cli_utils import HelpFormatter
 from sb3_latent.collect_cli import add_parser as add_collect_parser
 from sb3_latent.export.cli import add_parser as add_export_parser
+from sb3_latent.finetune.cli import add_parser as add_finetune_parser
 from sb3_latent.import_cli import add_parser as add_import_parser
 from sb3_latent.zoo.cli import add_parsers as add_zoo_parsers
 
@@ -25,6 +26,7 @@ COMMAND_PARSERS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     add_collect_parser,  # collect
     add_import_parser,  # import
     add_zoo_parsers,  # train, enjoy, plot
+    add_finetune_parser,  # finetune
     add_benchmark_parser,  # benchmark
     add_analyze_parser,  # analyze
     add_export_parser,  # export

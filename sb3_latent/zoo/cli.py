@@ -150,6 +150,19 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="evaluate (and checkpoint) every N gradient steps; 0: only at the end",
     )
+    add_run_flags(
+        p,
+        hyperparams_help="override config keys, values as Python (learning_rate:1e-4 "
+        'policy_kwargs:"dict(net_arch=[256, 256])" learning_rate:lin_3e-4) (default: none)',
+        tensorboard_help="also write tensorboard events to TENSORBOARD_DIR/ALGO/<run> (default: off)",
+        resume_help="continue a run of ALGO on DATASET_ID (the latest, or --exp-id) from its last valid checkpoint",
+    )
+    p.set_defaults(func=_run_train)
+
+
+def add_run_flags(p: argparse.ArgumentParser, hyperparams_help: str, tensorboard_help: str, resume_help: str) -> None:
+    """The flags ``train`` shares with ``finetune``: --eval-episodes, --device, --hyperparams, -tb,
+    --no-progress, --resume, --exp-id and --keep-checkpoints (the help texts that differ are given)."""
     p.add_argument(
         "--eval-episodes", type=_int_at_least(1), default=10, metavar="N", help="episodes per evaluation"
     )
@@ -160,27 +173,11 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         help="torch device; cuda or mps must be available (auto: cuda when it is, else cpu)",
     )
     p.add_argument(
-        "--hyperparams",
-        nargs="+",
-        type=_hyperparam,
-        default=[],
-        metavar="KEY:VALUE",
-        help="override config keys, values as Python (learning_rate:1e-4 "
-        'policy_kwargs:"dict(net_arch=[256, 256])" learning_rate:lin_3e-4) (default: none)',
+        "--hyperparams", nargs="+", type=_hyperparam, default=[], metavar="KEY:VALUE", help=hyperparams_help
     )
-    p.add_argument(
-        "-tb",
-        "--tensorboard-log",
-        default=None,
-        metavar="TENSORBOARD_DIR",
-        help="also write tensorboard events to TENSORBOARD_DIR/ALGO/<run> (default: off)",
-    )
+    p.add_argument("-tb", "--tensorboard-log", default=None, metavar="TENSORBOARD_DIR", help=tensorboard_help)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue a run of ALGO on DATASET_ID (the latest, or --exp-id) from its last valid checkpoint",
-    )
+    p.add_argument("--resume", action="store_true", help=resume_help)
     _add_exp_id(p)
     p.add_argument(
         "--keep-checkpoints",
@@ -189,7 +186,6 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         metavar="K",
         help="keep the newest K checkpoints (and the one of the best evaluation); older ones are deleted",
     )
-    p.set_defaults(func=_run_train)
 
 
 def _add_exp_id(p: argparse.ArgumentParser) -> None:

@@ -1,0 +1,200 @@
+"""Offline to online: :func:`finetune` continues a trained model in its env with SB3's own ``learn()``.
+
+Nothing here steps the env or calls ``train()`` in a loop of its own: the model's replay buffer
+becomes a :class:`~sb3_latent.finetune.buffers.MixedReplayBuffer` (the dataset, then what is
+collected), SB3's knobs are set for online learning (:mod:`sb3_latent.finetune.settings`), and
+``OffPolicyAlgorithm.learn`` runs ``collect_rollouts`` / ``train`` as for any SB3 agent. Our
+offline algorithms override ``learn()`` to train from the dataset, so SB3's is called explicitly.
+Timesteps are env steps.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_latent.atomic import save_model
+from sb3_latent.bc import BC
+from sb3_latent.checkpoints import CHECKPOINT_PREFIX, AtomicCheckpointCallback, DeferredInterrupt, checkpoint_path
+from sb3_latent.data import OfflineData
+from sb3_latent.evaluation import OfflineEvalCallback, vec_env
+from sb3_latent.finetune.adapt import bc_as_td3, env_action_recorder, latent_wrapper, scaled_decoder
+from sb3_latent.finetune.buffers import MixedReplayBuffer, mixed_replay_buffer
+from sb3_latent.finetune.callbacks import GradientStepLogger, OnlineStart, StopOnInterrupt, online_gradient_steps
+from sb3_latent.finetune.journal import OnlineRecorder, TransitionJournal
+from sb3_latent.finetune.online_data import JOURNAL_DIR, ONLINE_DATASET_DIR, open_online_dataset
+from sb3_latent.finetune.settings import FinetuneError, FinetuneSettings, configure
+from sb3_latent.offline import check_model_matches
+
+CHECKPOINT_DIR = "checkpoints"
+
+
+def mixed_buffer(
+    model: OffPolicyAlgorithm,
+    env: gym.Env | VecEnv,
+    data: OfflineData | ReplayBuffer,
+    online_capacity: int,
+    offline_fraction: float | None = None,
+    reward_scale: float | None = None,
+    reward_shift: float | None = None,
+) -> MixedReplayBuffer:
+    """The fine-tuning buffer of ``model``: ``data`` (PLAS: encoded by the env's latent wrapper), room for the rest.
+
+    Rewards of new transitions get the dataset's transform (``OfflineData.reward_scale`` and
+    ``reward_shift``) unless given.
+    """
+    wrapper = latent_wrapper(env)
+    scale, shift = 1.0, 0.0
+    if isinstance(data, OfflineData):
+        scale, shift = data.reward_scale, data.reward_shift
+        offline = wrapper.latent_buffer(data, device="cpu") if wrapper is not None else data.to_replay_buffer(device="cpu")
+    else:
+        offline = data
+    check_model_matches(model, offline, getattr(data, "dataset_id", None))
+    return mixed_replay_buffer(
+        offline, online_capacity, device=model.device, offline_fraction=offline_fraction,
+        reward_scale=scale if reward_scale is None else reward_scale, reward_shift=shift if reward_shift is None else reward_shift,
+        env_action_fn=None if wrapper is None else scaled_decoder(wrapper),
+    )  # fmt: skip
+
+
+def _check_env(model: OffPolicyAlgorithm, env: gym.Env | VecEnv, what: str) -> None:
+    if isinstance(env, VecEnv) and env.num_envs != 1:
+        raise FinetuneError(f"{what} must be one env (a VecEnv of {env.num_envs} given).")
+    if not isinstance(env.observation_space, spaces.Box) or env.observation_space.shape != model.observation_space.shape:
+        raise FinetuneError(f"{what}'s observations {env.observation_space} are not the model's {model.observation_space}.")
+    if env.action_space != model.action_space:
+        raise FinetuneError(f"{what}'s actions {env.action_space} are not the model's {model.action_space} (PLAS acts in "
+                            "its LatentActionWrapper: pass the wrapped env).")  # fmt: skip
+
+
+def _recorder(
+    save_dir: Path, freq: int, start_step: int, buffer: MixedReplayBuffer, model: OffPolicyAlgorithm,
+    env: gym.Env | VecEnv, data: OfflineData | ReplayBuffer,
+) -> OnlineRecorder:  # fmt: skip
+    """The run's journal cut at ``start_step`` (its transitions back in ``buffer``), its dataset rewritten, the recorder."""
+    journal = TransitionJournal(save_dir / JOURNAL_DIR)
+    rows = journal.cut(start_step)
+    if len(rows.get("rewards", ())):
+        buffer.extend(rows)
+    dataset = open_online_dataset(save_dir / ONLINE_DATASET_DIR, model, env, data)
+    dataset.add(rows)
+    return OnlineRecorder(journal, freq, dataset, env_action_recorder(env))
+
+
+def finetune(
+    model: OffPolicyAlgorithm,
+    env: gym.Env | VecEnv,
+    data: OfflineData | ReplayBuffer,
+    n_env_steps: int,
+    settings: FinetuneSettings | None = None,
+    *,
+    eval_env: gym.Env | VecEnv | None = None,
+    eval_freq: int = 5_000,
+    n_eval_episodes: int = 10,
+    save_dir: str | Path | None = None,
+    checkpoint_freq: int | None = None,
+    keep_checkpoints: int | None = None,
+    resume: bool = False,
+    callback: BaseCallback | list[BaseCallback] | None = None,
+    progress_bar: bool = False,
+    log_interval: int = 1,
+    seed: int | None = None,
+    tb_log_name: str = "finetune",
+    **setting_overrides: Any,
+) -> OffPolicyAlgorithm:
+    """Fine-tune ``model`` online in ``env`` for ``n_env_steps`` env steps, its replay buffer seeded with ``data``.
+
+    :param model: any SB3 off-policy model trained offline (TD3, SAC, PLAS's TD3 in its latent
+        wrapper, DQS, TD3+BC, IQL...). A :class:`~sb3_latent.bc.BC` becomes a TD3 with BC's actor
+        and a fresh critic (:func:`~sb3_latent.finetune.adapt.bc_as_td3`), which is returned.
+    :param env: the env it acts in (PLAS: the ``LatentActionWrapper``), one env; seeded with ``seed``.
+    :param data: the dataset (an :class:`OfflineData`; PLAS: encoded with ``env.latent_buffer``) or
+        a full SB3 replay buffer of it.
+    :param n_env_steps: env steps of the whole fine-tune run (with ``resume``: including those done).
+    :param settings: :class:`FinetuneSettings`; ``setting_overrides`` are its fields by keyword.
+    :param eval_env: evaluated before the first step (the offline score), every ``eval_freq`` env
+        steps and at the end, ``n_eval_episodes`` episodes each (``evaluations.npz`` in ``save_dir``).
+    :param save_dir: the run's folder: ``checkpoints/`` every ``checkpoint_freq`` env steps (default
+        ``eval_freq``) and on Ctrl-C, ``evaluations.npz``, ``best_model.zip``, the journal of online
+        transitions (``online/``) and the Minari dataset of them (``online_dataset/``).
+    :param resume: ``model`` was loaded from the newest checkpoint in ``save_dir/checkpoints``:
+        continue its step count, its evaluations and the transitions it had collected by then.
+    :return: the fine-tuned model; ``model.finetune_stats`` has the online steps and gradient steps.
+    """
+    settings = FinetuneSettings.from_dict({**vars(settings or FinetuneSettings()), **setting_overrides})
+    if n_env_steps < 0:
+        raise FinetuneError(f"n_env_steps must be >= 0, got {n_env_steps}.")
+    if resume and save_dir is None:
+        raise FinetuneError("resume=True continues the run in save_dir: pass save_dir.")
+    from_bc = isinstance(model, BC)
+    if from_bc:
+        model = bc_as_td3(model, env, seed=seed)
+    _check_env(model, env, "env")
+    if eval_env is not None:
+        if eval_env is env:
+            raise FinetuneError("eval_env must be an env of its own: evaluating in the training env would cut its episodes.")
+        _check_env(model, eval_env, "eval_env")
+    settings = settings.resolved(model, from_bc)
+    capacity = settings.buffer_size or max(n_env_steps, 1)
+    buffer = mixed_buffer(model, env, data, capacity, settings.offline_fraction)
+    configure(model, settings)
+    model.replay_buffer = buffer
+    if seed is not None:
+        model.set_random_seed(seed)
+    model.set_env(env if isinstance(env, VecEnv) else vec_env(env, seed))
+    start_step = int(model.num_timesteps) if resume else 0
+
+    freq = checkpoint_freq or eval_freq or 10_000
+    recorder = None if save_dir is None else _recorder(Path(save_dir), freq, start_step, buffer, model, env, data)
+    interrupt = DeferredInterrupt()
+    eval_callback = None
+    if eval_env is not None:
+        score_fn = data.normalized_score if isinstance(data, OfflineData) and data.has_ref_scores else buffer.score_fn
+        eval_callback = OfflineEvalCallback(
+            eval_env, score_fn=score_fn, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, verbose=model.verbose,
+            log_path=None if save_dir is None else str(save_dir), best_model_save_path=None if save_dir is None else str(save_dir),
+        )  # fmt: skip
+        if resume:
+            eval_callback.restore(start_step)
+    own = [GradientStepLogger(), *([recorder] if recorder else []), StopOnInterrupt(interrupt),
+           *([eval_callback] if eval_callback else [])]  # fmt: skip
+    if save_dir is not None:  # after the recorder: the transitions of a checkpoint's step are on disk before it
+        own.append(AtomicCheckpointCallback(freq, str(Path(save_dir) / CHECKPOINT_DIR), CHECKPOINT_PREFIX, keep=keep_checkpoints,
+                                            best_step=None if eval_callback is None else eval_callback.best_step))  # fmt: skip
+    for cb in own:
+        cb.n_calls = start_step
+    user = list(callback) if isinstance(callback, list) else ([callback] if callback else [])
+    start = OnlineStart(None if resume else eval_callback, 0 if resume else settings.critic_warmup_steps, resumed=resume)
+    chained = CallbackList([start, *user, *own])
+
+    with interrupt:
+        OffPolicyAlgorithm.learn(model, max(0, n_env_steps - start_step), callback=chained, log_interval=log_interval,
+                                 tb_log_name=tb_log_name, reset_num_timesteps=not resume, progress_bar=progress_bar)  # fmt: skip
+    if interrupt.pending:
+        if recorder is not None and save_dir is not None:
+            recorder.flush()
+            path = save_model(model, checkpoint_path(Path(save_dir) / CHECKPOINT_DIR, model.num_timesteps))
+            print(f"\nInterrupted at env step {model.num_timesteps}; checkpoint saved to {path}", file=sys.stderr)
+        raise KeyboardInterrupt
+    if eval_callback is not None:
+        eval_callback.evaluate_now()
+    if recorder is not None:
+        recorder.finish()
+    model.finetune_stats = {  # type: ignore[attr-defined]
+        "env_steps": int(model.num_timesteps),
+        "gradient_steps": online_gradient_steps(model),
+        "settings": vars(settings),
+        "offline_transitions": buffer.n_offline,
+        "online_transitions": buffer.n_online,
+        "online_episodes": None if recorder is None or recorder.dataset is None else recorder.dataset.n_episodes,
+    }
+    return model
