@@ -161,3 +161,14 @@ def test_a_run_killed_before_its_config_was_written_starts_again(pendulum_id, tm
                     eval_episodes=1, resume=True, no_progress=True, verbose=0, device="cpu")  # fmt: skip
     assert summary["run_dir"] == str(empty) and summary["n_timesteps"] == 10 and summary["resumed_from"] is None
     assert runs.run_ids(tmp_path, "bc", pendulum_id) == [1]
+
+
+def test_resume_takes_the_run_named_by_exp_id(pendulum_id, tmp_path, monkeypatch):
+    from sb3_latent.zoo import training
+
+    common = dict(algo="bc", dataset=pendulum_id, log_folder=str(tmp_path), eval_freq=5, eval_episodes=1,
+                  no_progress=True, verbose=0, device="cpu")  # fmt: skip
+    first = training.train(n_timesteps=10, **common)
+    stopped = runs.new_run_dir(tmp_path, "bc", pendulum_id)  # run 2, killed at its very start
+    assert training.train(n_timesteps=10, resume=True, exp_id=1, **common)["run_dir"] == first["run_dir"]
+    assert training.train(n_timesteps=10, resume=True, exp_id=2, **common)["run_dir"] == str(stopped)
