@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -89,6 +90,7 @@ def train_offline(
     tb_log_name: str = "run",
     final_evaluation: bool = False,
     keep_checkpoints: int | None = None,
+    best_step: Callable[[], int | None] | None = None,
 ) -> OffPolicyAlgorithm:
     """Train ``model`` for ``n_gradient_steps`` gradient steps on ``data`` without stepping any env.
 
@@ -112,6 +114,8 @@ def train_offline(
         ``eval_log_path`` up to the checkpoint's step are kept (the curve goes on).
     :param keep_checkpoints: keep only the newest K checkpoints, plus the one at the best
         evaluation's step (None: keep all).
+    :param best_step: the step whose checkpoint pruning keeps (default: the best evaluation's;
+        e.g. the OPE-best step when there is no eval env).
     :param final_evaluation: evaluate once more at the last step unless an evaluation fell there
         (``eval_freq=0`` with this: only the final evaluation).
     :return: the trained model. ``model.offline_stats`` holds the measured gradient steps/s.
@@ -156,7 +160,8 @@ def train_offline(
         own.append(
             AtomicCheckpointCallback(
                 checkpoint_freq or eval_freq or 10_000, str(checkpoint_dir), CHECKPOINT_PREFIX,
-                keep=keep_checkpoints, best_step=None if eval_callback is None else eval_callback.best_step,
+                keep=keep_checkpoints,
+                best_step=best_step or (None if eval_callback is None else eval_callback.best_step),
             )
         )  # fmt: skip
     chained = CallbackList(callbacks + own)

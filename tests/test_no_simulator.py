@@ -77,3 +77,17 @@ def test_the_trained_controller_exports_and_acts_without_torch(plant_id, tmp_pat
         z, _ = loaded.model.predict(o, deterministic=True)
         np.testing.assert_allclose(a, expected(z), atol=1e-5)
     assert actions.shape == (8, 1) and np.all(np.abs(actions) <= 1.0)
+
+
+def test_checkpoints_of_a_run_without_an_env_are_judged_by_ope(plant_id, tmp_path, capsys):
+    assert main(["train", "--algo", "bc", "--dataset", plant_id, "--n-timesteps", "40", "--eval-freq", "20",
+                 "--no-progress", "-f", str(tmp_path), "--ope-fqe-steps", "10", "--keep-checkpoints", "1",
+                 "--hyperparams", "batch_size:16"]) == 0  # fmt: skip
+    run = next((tmp_path / "bc").iterdir())
+    best = json.loads((run / "summary.json").read_text())["ope_best_timestep"]
+    kept = sorted(p.name for p in (run / "checkpoints").iterdir())
+    assert f"rl_model_{best}_steps.zip" in kept  # pruning keeps the OPE-best checkpoint
+    capsys.readouterr()
+    assert main(["analyze", "ope", str(run), "--checkpoints", "--fqe-steps", "10", "--out", str(tmp_path / "ope")]) == 0
+    table = (tmp_path / "ope" / "ope.md").read_text()
+    assert table.count("| checkpoint |") == len(kept) and "| final |" in table

@@ -16,9 +16,16 @@ from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError
 
 NOTEBOOKS_DIR = Path(__file__).resolve().parent.parent / "notebooks"
-NOTEBOOKS = ["01_plas_quickstart.ipynb", "02_dqs_diffusion_policy.ipynb", "03_bring_your_own_env.ipynb"]
+NOTEBOOKS = [
+    "01_plas_quickstart.ipynb",
+    "02_dqs_diffusion_policy.ipynb",
+    "03_bring_your_own_env.ipynb",
+    "04_no_simulator.ipynb",
+]
 #: seconds one cell may take with the quick budgets (the slowest takes well under a minute)
 CELL_TIMEOUT = 600
+#: notebook -> modules of an optional extra it needs (skipped with the reason when missing)
+EXTRAS = {"04_no_simulator.ipynb": (("onnx", "onnxruntime"), "pip install 'sb3-latent[export]'")}
 
 
 def test_every_notebook_is_tested():
@@ -27,6 +34,9 @@ def test_every_notebook_is_tested():
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
 def test_notebook_runs_quick(name, monkeypatch):
+    modules, install = EXTRAS.get(name, ((), ""))
+    for module in modules:
+        pytest.importorskip(module, reason=f"{name} needs {module}: {install}")
     monkeypatch.setenv("SB3_LATENT_QUICK", "1")
     monkeypatch.setenv("OMP_WAIT_POLICY", "PASSIVE")
     nb = nbformat.read(NOTEBOOKS_DIR / name, as_version=4)

@@ -54,10 +54,10 @@ def ope_run(
     :param fraction: / ``seed``: the split when the run recorded none.
     """
     from sb3_latent import checkpoints as ckpt
-    from sb3_latent.data import dataset_env, load
+    from sb3_latent.data import load
     from sb3_latent.ope import OffPolicyEvaluator, read_split, split_episodes
     from sb3_latent.zoo.registry import get_algo
-    from sb3_latent.zoo.runs import CHECKPOINT_DIR, FINAL_MODEL, load_run
+    from sb3_latent.zoo.runs import CHECKPOINT_DIR, FINAL_MODEL, load_run, run_env
 
     if fqe_fit not in FQE_FITS:
         raise ConfigError(f"fqe_fit must be one of {', '.join(FQE_FITS)}, got {fqe_fit!r}.")
@@ -77,7 +77,7 @@ def ope_run(
     if checkpoints:
         env_kwargs = dict(loaded.hyperparams.get("env_kwargs") or {})
         for _, path in ckpt.checkpoints(loaded.run_dir / CHECKPOINT_DIR):
-            raw_env = dataset_env(loaded.dataset, loaded.saved_args.get("env"), **env_kwargs)
+            raw_env = run_env(loaded.saved_args, **env_kwargs)  # the spaces alone for a --no-env run
             models.append(("checkpoint", *spec.load(path, raw_env, loaded.run_dir, loaded.hyperparams, device=device)))
     scores = evaluated_scores(loaded.run_dir)
     rows = []

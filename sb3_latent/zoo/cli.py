@@ -9,7 +9,7 @@ from sb3_latent.cli_utils import HelpFormatter, print_error
 from sb3_latent.registration import add_gym_packages_argument
 
 ALGO_HELP = (
-    "plas, plas_p (with perturbation), dqs, diffusion_ql, diffusion_bc, bc, td3 (plain offline TD3), "
+    "plas, plas_p (with perturbation), dqs, diffusion_ql, diffusion_bc, td3bc (TD3+BC), iql, bc, td3 (plain offline TD3), "
     "or any other SB3 / sb3-contrib off-policy algorithm by its SB3 name (sac, ddpg, tqc, crossq)"
 )
 

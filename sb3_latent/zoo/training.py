@@ -377,6 +377,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         tb_log_name=run_dir.name,
         final_evaluation=True,
         keep_checkpoints=args.keep_checkpoints,
+        best_step=None if ope is None or args.select_by != "ope" else (lambda: ope.best_timestep),
     )
     if ope is not None:
         ope.evaluate_now()  # the final model too (nothing when the last step was evaluated)
