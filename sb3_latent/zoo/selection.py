@@ -18,6 +18,10 @@ import numpy as np
 from sb3_latent.data import OfflineData
 
 SELECT_BY = ("eval", "ope")
+#: FQE fits on at most this many transitions (a seeded subset): the evaluated policy's actions at
+#: every next observation are computed once per evaluation, which for DQS over 60k transitions
+#: costs over a minute on a CPU (benchmarks/README.md, OPE section)
+OPE_MAX_TRANSITIONS = 20_000
 
 
 def split_for_ope(
@@ -50,6 +54,7 @@ def ope_callback(
         best_model_save_path=run_dir,
         env=model_env,
         verbose=verbose,
+        fqe_kwargs={"max_transitions": OPE_MAX_TRANSITIONS},
     )
 
 
