@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import importlib
+import sys
+import types
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -22,3 +24,15 @@ def lazy_getattr(package: str, modules: Mapping[str, str]) -> Callable[[str], An
         return loaded if module == name else getattr(loaded, name)
 
     return __getattr__
+
+
+def callable_package(package: str, function: str) -> None:
+    """Make ``package`` callable as its ``function`` (``sb3_latent.export(...)``): a package and a
+    public function of the same name cannot both be attributes of the parent, so the package is it."""
+
+    class CallablePackage(types.ModuleType):
+        def __call__(self, *args: Any, **kwargs: Any) -> Any:
+            return getattr(self, function)(*args, **kwargs)
+
+    CallablePackage.__doc__ = f"``{package}`` is both a package and, called, its :func:`{function}`."
+    sys.modules[package].__class__ = CallablePackage

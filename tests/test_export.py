@@ -23,9 +23,8 @@ import sb3_latent.data as sd
 from sb3_latent.cli import main
 from sb3_latent.dqs import DQS
 from sb3_latent.export import ExportError, export, predict_noise, runner_path
-from sb3_latent.export.build import find_latent_wrapper
 from sb3_latent.export.cli import load_for_export
-from sb3_latent.plas import PLASAgent, load_plas
+from sb3_latent.plas import PLASAgent, find_latent_wrapper, load_plas
 from sb3_latent.zoo import runs as zoo_runs
 from sb3_latent.zoo import training
 from tests import test_contract as contract

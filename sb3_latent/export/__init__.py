@@ -15,12 +15,9 @@ Public names load on first use, so ``sb3-latent --help`` imports no torch.
 
 from __future__ import annotations
 
-import sys
-import types
 from pathlib import Path
-from typing import Any
 
-from sb3_latent._lazy import lazy_getattr
+from sb3_latent._lazy import callable_package, lazy_getattr
 
 #: public name -> module holding it
 _LAZY = {
@@ -44,11 +41,4 @@ def runner_path() -> Path:
     return Path(__file__).with_name("onnx_runner.py")
 
 
-class _CallableModule(types.ModuleType):
-    """``sb3_latent.export`` is both this package and, called, the :func:`export` function."""
-
-    def __call__(self, *args: Any, **kwargs: Any) -> Path:
-        return self.export(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
+callable_package(__name__, "export")

@@ -19,26 +19,13 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv, VecEnvWrapper
+from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_latent.dqs.policies import DiffusionPolicy
 from sb3_latent.export.graphs import ActorGraph, DiffusionGraph, ExportError, PLASGraph, PolicyGraph
 from sb3_latent.plas.agent import PLASAgent
 from sb3_latent.plas.policies import LatentTD3Policy
-from sb3_latent.plas.wrapper import LatentActionWrapper
-
-
-def find_latent_wrapper(env: Any) -> LatentActionWrapper | None:
-    """The :class:`LatentActionWrapper` in ``env`` (a gym env or an SB3 ``DummyVecEnv``, wrapped or not), else None."""
-    while isinstance(env, VecEnvWrapper):
-        env = env.venv
-    if isinstance(env, DummyVecEnv):
-        env = env.envs[0]
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, LatentActionWrapper):
-            return env
-        env = env.env
-    return None
+from sb3_latent.plas.wrapper import find_latent_wrapper
 
 
 def _policy_of(model_or_policy: Any) -> BasePolicy:

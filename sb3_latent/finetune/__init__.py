@@ -12,11 +12,7 @@ first use, so ``sb3-latent --help`` imports no torch.
 
 from __future__ import annotations
 
-import sys
-import types
-from typing import Any
-
-from sb3_latent._lazy import lazy_getattr
+from sb3_latent._lazy import callable_package, lazy_getattr
 
 #: public name -> module holding it
 _LAZY = {
@@ -37,11 +33,4 @@ __all__ = sorted(_LAZY)
 __getattr__ = lazy_getattr(__name__, _LAZY)
 
 
-class _CallableModule(types.ModuleType):
-    """``sb3_latent.finetune`` is both this package and, called, the :func:`finetune` function."""
-
-    def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        return self.finetune(*args, **kwargs)
-
-
-sys.modules[__name__].__class__ = _CallableModule
+callable_package(__name__, "finetune")

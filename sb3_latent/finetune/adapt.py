@@ -14,19 +14,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_latent.data.spaces import unscale_action
-from sb3_latent.plas.wrapper import LatentActionWrapper
-
-
-def latent_wrapper(env: gym.Env | VecEnv | None) -> LatentActionWrapper | None:
-    """The :class:`LatentActionWrapper` inside ``env`` (a one-env VecEnv, Monitor and other wrappers looked through)."""
-    if isinstance(env, VecEnv):
-        envs = getattr(env, "envs", None)
-        env = envs[0] if envs else None
-    while env is not None:
-        if isinstance(env, LatentActionWrapper):
-            return env
-        env = getattr(env, "env", None)
-    return None
+from sb3_latent.plas.wrapper import LatentActionWrapper, find_latent_wrapper
 
 
 def scaled_decoder(wrapper: LatentActionWrapper) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
@@ -43,7 +31,7 @@ def scaled_decoder(wrapper: LatentActionWrapper) -> Callable[[np.ndarray, np.nda
 
 def env_action_space(env: gym.Env | VecEnv) -> spaces.Box:
     """The action space of the env under a PLAS wrapper (the actions a recording keeps), else ``env``'s."""
-    wrapper = latent_wrapper(env)
+    wrapper = find_latent_wrapper(env)
     space = wrapper.env.action_space if wrapper is not None else env.action_space
     assert isinstance(space, spaces.Box)
     return space
@@ -51,7 +39,7 @@ def env_action_space(env: gym.Env | VecEnv) -> spaces.Box:
 
 def env_action_recorder(env: gym.Env | VecEnv) -> Callable[[np.ndarray, np.ndarray], np.ndarray] | None:
     """``(obs, buffer actions) -> env actions in the env's units`` for a PLAS env; None where they are the same."""
-    wrapper = latent_wrapper(env)
+    wrapper = find_latent_wrapper(env)
     if wrapper is None:
         return None
     decode, box = scaled_decoder(wrapper), env_action_space(env)

@@ -26,13 +26,14 @@ from sb3_latent.bc import BC
 from sb3_latent.checkpoints import CHECKPOINT_PREFIX, AtomicCheckpointCallback, DeferredInterrupt, checkpoint_path
 from sb3_latent.data import OfflineData
 from sb3_latent.evaluation import OfflineEvalCallback, vec_env
-from sb3_latent.finetune.adapt import bc_as_td3, env_action_recorder, latent_wrapper, scaled_decoder
+from sb3_latent.finetune.adapt import bc_as_td3, env_action_recorder, scaled_decoder
 from sb3_latent.finetune.buffers import MixedReplayBuffer, mixed_replay_buffer
 from sb3_latent.finetune.callbacks import GradientStepLogger, OnlineStart, StopOnInterrupt, online_gradient_steps
 from sb3_latent.finetune.journal import OnlineRecorder, TransitionJournal
 from sb3_latent.finetune.online_data import JOURNAL_DIR, ONLINE_DATASET_DIR, open_online_dataset
 from sb3_latent.finetune.settings import FinetuneError, FinetuneSettings, configure
 from sb3_latent.offline import check_model_matches
+from sb3_latent.plas.wrapper import find_latent_wrapper
 
 CHECKPOINT_DIR = "checkpoints"
 
@@ -51,7 +52,7 @@ def mixed_buffer(
     Rewards of new transitions get the dataset's transform (``OfflineData.reward_scale`` and
     ``reward_shift``) unless given.
     """
-    wrapper = latent_wrapper(env)
+    wrapper = find_latent_wrapper(env)
     scale, shift = 1.0, 0.0
     if isinstance(data, OfflineData):
         scale, shift = data.reward_scale, data.reward_shift

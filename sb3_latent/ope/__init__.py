@@ -25,7 +25,7 @@ from sb3_latent._lazy import lazy_getattr
 _MODULES = {
     "split": ["SPLIT_FILE", "episode_subset", "read_split", "split_episodes", "write_split"],
     "fitted_q": ["AGGREGATES", "FQE", "FQECritic", "FQEResult", "default_horizon", "fqe"],
-    "policies": ["ModelPolicy", "PolicyFn", "latent_wrapper_of", "policy_fn_of"],
+    "policies": ["ModelPolicy", "PolicyFn", "policy_fn_of"],
     "signals": [
         "SIGNALS", "OffPolicyEvaluator", "action_distance", "critic_reward_units", "critic_signals",
         "initial_observations",

@@ -11,27 +11,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from sb3_latent.data import OfflineData
 from sb3_latent.data.spaces import unscale_action
+from sb3_latent.plas.wrapper import find_latent_wrapper
 
 #: observations (B, obs_dim) float32, flat as the dataset stores them -> env actions (B, act_dim)
 PolicyFn = Callable[[np.ndarray], np.ndarray]
-
-
-def latent_wrapper_of(env: Any) -> Any:
-    """The :class:`~sb3_latent.plas.LatentActionWrapper` in ``env``'s wrapper chain (or a one-env VecEnv's), else None."""
-    from sb3_latent.plas.wrapper import LatentActionWrapper
-
-    envs = getattr(env, "envs", None)  # DummyVecEnv: look inside its (only) env
-    inner = envs[0] if envs else env
-    while inner is not None:
-        if isinstance(inner, LatentActionWrapper):
-            return inner
-        inner = inner.env if isinstance(inner, gym.Wrapper) else None
-    return None
 
 
 class ModelPolicy:
@@ -50,7 +37,7 @@ class ModelPolicy:
     def __init__(self, model: Any, env: Any = None, batch_size: int = 4096):
         self.model, self.batch_size = model, int(batch_size)
         get_env = getattr(model, "get_env", None)
-        self.wrapper = latent_wrapper_of(env) or (latent_wrapper_of(get_env()) if get_env is not None else None)
+        self.wrapper = find_latent_wrapper(env) or (find_latent_wrapper(get_env()) if get_env is not None else None)
         if self.wrapper is None and getattr(getattr(model, "policy", None), "latent_decoder", None) is not None:
             raise ValueError(
                 "This model acts in a CVAE's latent space: pass env=... (its LatentActionWrapper, e.g. "

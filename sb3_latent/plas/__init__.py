@@ -2,7 +2,7 @@ from sb3_latent.plas.agent import PLASAgent, load_plas_agent, save_plas_agent
 from sb3_latent.plas.pipeline import VARIANTS, PLASSetup, load_plas, make_plas
 from sb3_latent.plas.plas import PLAS
 from sb3_latent.plas.policies import LatentTD3Policy
-from sb3_latent.plas.wrapper import LatentActionWrapper
+from sb3_latent.plas.wrapper import LatentActionWrapper, find_latent_wrapper
 
 __all__ = [
     "PLAS",
@@ -13,6 +13,7 @@ __all__ = [
     "PLASSetup",
     "load_plas",
     "load_plas_agent",
+    "find_latent_wrapper",
     "make_plas",
     "save_plas_agent",
 ]

@@ -34,6 +34,22 @@ def _load_cvae(
     return ConditionalVAE.load(path, device=device), path
 
 
+def find_latent_wrapper(env: Any) -> LatentActionWrapper | None:
+    """The :class:`LatentActionWrapper` in ``env`` (a gym env or a one-env SB3 ``DummyVecEnv``, wrapped
+    or not, e.g. in ``Monitor``), else None."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecEnvWrapper
+
+    while isinstance(env, VecEnvWrapper):
+        env = env.venv
+    if isinstance(env, DummyVecEnv):
+        env = env.envs[0]
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, LatentActionWrapper):
+            return env
+        env = env.env
+    return None
+
+
 def latent_box(latent_dim: int, max_latent_action: float, phi: float, action_dim: int) -> spaces.Box:
     """The latent action space: ``latent_dim`` components in [-max_latent_action, max_latent_action],
     then, when ``phi > 0``, ``action_dim`` residual components in [-1, 1]."""
