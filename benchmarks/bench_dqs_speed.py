@@ -38,8 +38,9 @@ from sb3_latent.data import OfflineData
 from sb3_latent.dqs import DQS
 from sb3_latent.models.diffusion import make_schedule
 
-VARIANTS = ("late", "late_as_published", "full", "none")
-CALLS = {"late": "9 (4)", "late_as_published": "7 (2)", "full": "11 (6)", "none": "1 (1)"}
+# "late+final": "late" with its chain's 0 -> clean step kept (``late_final_step=True``), as before issue 16.
+VARIANTS = ("late", "late+final", "late_as_published", "full", "none")
+CALLS = {"late": "8 (3)", "late+final": "9 (4)", "late_as_published": "7 (2)", "full": "11 (6)", "none": "1 (1)"}
 
 
 def synthetic_data(obs_dim: int, act_dim: int, n: int = 50_000, seed: int = 0) -> tuple[OfflineData, gym.Env]:
@@ -179,8 +180,11 @@ class PlainDQS:
             else:
                 n = int(0.4 * self.T)
                 x_n = self.alpha[n] * a + self.sigma[n] * th.randn_like(a)
-                last = 0 if self.variant == "late" else n - 1  # as published: one step labelled n - 1
-                x0 = self.p_sample(self.actor, x_n, s, n if self.variant == "late" else n - 1, last)
+                # late: n steps n -> .. -> 1 -> level 0, which the cosine schedule makes the clean
+                # action (sigma_0 = 0.0064); as published: one step labelled n - 1.
+                last = {"late": 1, "late+final": 0}.get(self.variant, n - 1)
+                first = n - 1 if self.variant == "late_as_published" else n
+                x0 = self.p_sample(self.actor, x_n, s, first, last)
             sx = th.cat([s, x0], -1)
             q1, q2 = self.q1(sx), self.q2(sx)
             loss = bc_loss - q1.mean() / q2.abs().mean().detach()
@@ -242,7 +246,8 @@ def main() -> None:
             "DiffusionPolicy",
             env,
             dataset=data,
-            q_guidance=variant,
+            q_guidance="late" if variant == "late+final" else variant,
+            late_final_step=True if variant == "late+final" else None,
             batch_size=args.batch_size,
             n_action_candidates=1 if variant == "none" else 50,
             device=device,

@@ -88,6 +88,16 @@ def test_partial_chain_labels():
     net = Recorder(NoisePredictor(3, 2, (16,)))
     diffusion.denoise_from(net, th.randn(4, 2), 2, th.randn(4, 3))
     assert [t for t, _ in net.calls] == [2, 1, 0]
+    net.calls.clear()
+    diffusion.denoise_from(net, th.randn(4, 2), 2, th.randn(4, 3), stop_at_level0=True)
+    assert [t for t, _ in net.calls] == [2, 1]
+    with pytest.raises(ValueError, match="n >= 1"):
+        diffusion.denoise_from(net, th.randn(4, 2), 0, th.randn(4, 3), stop_at_level0=True)
+
+
+def test_level0_is_clean_only_for_the_cosine_schedule():
+    assert GaussianDiffusion(5, "cosine").level0_is_clean  # sigma_0 = 0.0064
+    assert not GaussianDiffusion(5, "vp").level0_is_clean  # sigma_0 = 0.44
 
 
 @pytest.mark.parametrize("kind", ["cosine", "vp"])

@@ -171,7 +171,7 @@ def spy_batches(model):
 @pytest.mark.parametrize(
     "q_guidance, actor_labels",
     [
-        ("late", ["random", 2, 1, 0]),  # BC, then x_2 denoised 2 -> 1 -> 0 -> clean
+        ("late", ["random", 2, 1]),  # BC, then x_2 denoised 2 -> 1 -> 0 (cosine: level 0 is clean)
         ("late_as_published", ["random", 1]),  # one step, labelled one level too low
         ("full", ["random", 4, 3, 2, 1, 0]),  # the whole chain from noise
         ("none", ["random"]),
@@ -204,6 +204,45 @@ def test_q_guided_chain_labels_and_noise_level(data, q_guidance, actor_labels):
         assert abs(residual.mean().item()) < 0.1 and abs(residual.std().item() - 1.0) < 0.1
     if q_guidance == "full":
         assert abs(calls[1][1].std().item() - 1.0) < 0.1  # starts from N(0, I)
+
+
+@pytest.mark.parametrize(
+    "kwargs, actor_labels",
+    [
+        ({"late_final_step": True}, ["random", 2, 1, 0]),  # the 0 -> clean step kept on request
+        ({"schedule": "vp"}, ["random", 2, 1, 0]),  # vp's level 0 is noisy (sigma_0 = 0.44): kept
+        ({"late_fraction": 0.1}, ["random", 0]),  # n = 0: the final step is the only one
+    ],
+)
+def test_late_chain_keeps_the_final_step_where_it_matters(data, kwargs, actor_labels):
+    model = attach(DQS("DiffusionPolicy", Bandit(), dataset=data, policy_kwargs=TINY, seed=0, **kwargs), data)
+    calls, _ = spy_actor_calls(model)
+    model.train(1, batch_size=64)
+    assert [t for t, _ in calls] == actor_labels
+
+
+def test_late_chain_without_the_final_step_gives_the_same_q_gradient(data):
+    """The cosine schedule's 0 -> clean step moves x0 by sigma_0 * eps_theta (about 0.006) only:
+    dropping it leaves x0 within that bound and the actor's Q-loss gradient pointing the same way."""
+    grads, x0s = [], []
+    for final_step in (True, False):
+        model = attach(
+            DQS("DiffusionPolicy", Bandit(), dataset=data, policy_kwargs=TINY, seed=0, late_final_step=final_step),
+            data,
+        )
+        batch = model.replay_buffer.sample(256)
+        th.manual_seed(1)  # the same noise for both chains: the 0 -> clean step draws none
+        x0 = model._q_guided_action(batch.observations, batch.actions)
+        q_loss = -model.critic(batch.observations, x0)[0].mean()
+        model.actor.zero_grad()
+        q_loss.backward()
+        grads.append(th.cat([p.grad.flatten() for p in model.actor.parameters()]))
+        x0s.append(x0.detach())
+    sigma_0 = model.diffusion._sigma[0]
+    eps = model.actor(x0s[1], 0, batch.observations).detach()
+    assert (x0s[0] - x0s[1]).abs().max() <= sigma_0 * eps.abs().max() + 1e-5
+    assert (x0s[0] - x0s[1]).abs().max() > 0  # a real step was dropped, not a no-op
+    assert th.nn.functional.cosine_similarity(grads[0], grads[1], dim=0) > 0.99
 
 
 def test_target_update_defaults_follow_the_variant(data):

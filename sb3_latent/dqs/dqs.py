@@ -45,7 +45,9 @@ class DQS(OfflineAlgorithm):
     4. ``L_q = -Q_i(s, x0).mean() / |Q_j(s, x0)|.mean().detach()`` with (i, j) a random order of
        the twin critics, x0 from ``q_guidance``:
        ``"late"`` (DQS, the paper's intent): the dataset action noised to level
-       n = int(late_fraction * T), denoised n -> ... -> 0 with gradients (n + 1 denoiser calls);
+       n = int(late_fraction * T), denoised n -> ... -> 0 with gradients: n denoiser calls where
+       level 0 is already clean (cosine schedule, sigma_0 = 0.0064: the paper's count of 8 calls
+       per step, 3 with gradient), n + 1 with the 0 -> clean step otherwise (``late_final_step``);
        ``"late_as_published"`` (DQS code): the same noised action, but one denoising step labelled
        n - 1 (one level too low); ``"full"`` (Diffusion-QL): the whole chain from noise with
        gradients; ``"none"`` (Diffusion-BC): no Q term;
@@ -73,6 +75,10 @@ class DQS(OfflineAlgorithm):
     :param eta: Weight of L_q (the paper's alpha; 1.0 locomotion, 0.005 kitchen).
     :param q_guidance: ``"late"``, ``"late_as_published"``, ``"full"`` or ``"none"`` (see above).
     :param late_fraction: n = int(late_fraction * T) for the late variants (0.4: n = 2 of 5).
+    :param late_final_step: Whether ``"late"``'s chain ends with the step from level 0 to the
+        clean action. None: only where it matters, i.e. when level 0 is not already clean
+        (``"vp"`` schedule, sigma_0 = 0.44) or n = 0; with the cosine schedule the step moves x0
+        by sigma_0 * eps_theta (about 0.006) and costs a denoiser call with gradient.
     :param max_q_backup: Max-Q backup in the critic target (Diffusion-QL, antmaze).
     :param n_backup_samples: Draws per s' for the max-Q backup (10).
     :param critic_layer_norm: LayerNorm critics (DQS code) or plain Mish critics (Diffusion-QL).
@@ -131,6 +137,7 @@ class DQS(OfflineAlgorithm):
         eta: float = 1.0,
         q_guidance: str = "late",
         late_fraction: float = 0.4,
+        late_final_step: bool | None = None,
         max_q_backup: bool = False,
         n_backup_samples: int = 10,
         critic_layer_norm: bool = True,
@@ -185,6 +192,7 @@ class DQS(OfflineAlgorithm):
         self.eta = eta
         self.q_guidance = q_guidance
         self.late_fraction = late_fraction
+        self.late_final_step = late_final_step
         self.max_q_backup = max_q_backup
         self.n_backup_samples = n_backup_samples
         self.grad_norm = grad_norm
@@ -244,6 +252,11 @@ class DQS(OfflineAlgorithm):
         self.late_level = min(int(self.late_fraction * n_steps), n_steps - 1)
         if self.q_guidance == "late_as_published" and self.late_level < 1:
             raise ValueError("q_guidance='late_as_published' needs int(late_fraction * n_diffusion_steps) >= 1")
+        final_step = self.late_final_step
+        if final_step is None:
+            final_step = not self.diffusion.level0_is_clean
+        # From level 0 the final step is the only one, so it always stays there.
+        self.late_stop_at_level0 = not final_step and self.late_level >= 1
         self.train_critic = self.q_guidance != "none" or self.policy.n_action_candidates > 1
 
     def _create_aliases(self) -> None:
@@ -276,7 +289,7 @@ class DQS(OfflineAlgorithm):
         n = self.late_level
         x_n = self.diffusion.q_sample(a, n, th.randn_like(a))
         if self.q_guidance == "late":
-            return self.diffusion.denoise_from(self.actor, x_n, n, s)
+            return self.diffusion.denoise_from(self.actor, x_n, n, s, stop_at_level0=self.late_stop_at_level0)
         # late_as_published: the DQS code's warm start runs its sampler on levels [0, 0, .., n - 1]:
         # the one real step takes x_n with label n - 1; the step from level 0 to 0 is a no-op.
         return self.diffusion.p_step(self.actor, x_n, n - 1, s).clamp(-1.0, 1.0)

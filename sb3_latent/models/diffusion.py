@@ -28,6 +28,9 @@ import torch as th
 from torch import nn
 
 SCHEDULES = ("cosine", "vp")
+#: Largest sigma_0 for which level 0 counts as the clean action (one part in a hundred of the
+#: action range [-1, 1]); see :attr:`GaussianDiffusion.level0_is_clean`.
+LEVEL0_CLEAN_SIGMA = 0.01
 
 
 # ----------------------------------------------------------------------------------------------
@@ -237,12 +240,29 @@ class GaussianDiffusion(nn.Module):
         n: int,
         s: th.Tensor,
         generator: th.Generator | None = None,
+        stop_at_level0: bool = False,
     ) -> th.Tensor:
-        """The partial chain: x_n at level n, denoised n -> n-1 -> ... -> 0 -> clean (n + 1 calls)."""
+        """The partial chain: x_n at level n, denoised n -> n-1 -> ... -> 0 -> clean (n + 1 calls).
+
+        ``stop_at_level0``: end on the level-0 sample instead (n calls, n >= 1), for schedules whose
+        level 0 is the data up to ``sigma_0`` (:attr:`level0_is_clean`): the 0 -> clean step then
+        moves x by ``sigma_0 * eps_theta`` only.
+        """
+        if stop_at_level0 and n < 1:
+            raise ValueError("stop_at_level0 needs n >= 1: from level 0 there would be no step left")
         x = x_n
-        for t in range(n, -1, -1):
+        for t in range(n, 0 if stop_at_level0 else -1, -1):
             x = self.p_step(eps_model, x, t, s, generator)
         return x.clamp(-1.0, 1.0)
+
+    @property
+    def level0_is_clean(self) -> bool:
+        """Whether level 0 is the data up to float-sized noise: ``sigma_0 <= LEVEL0_CLEAN_SIGMA``.
+
+        True for the cosine schedule (sigma_0 = 0.0064 at T = 5: its grid starts at t_min = 1e-3,
+        kept only to avoid dividing by sigma = 0), False for ``"vp"`` (sigma_0 = 0.44 at T = 5).
+        """
+        return self._sigma[0] <= LEVEL0_CLEAN_SIGMA
 
     def sample(
         self,
