@@ -257,6 +257,29 @@ def test_target_update_defaults_follow_the_variant(data):
     assert bc.q_guidance == "none" and not bc.train_critic
 
 
+def test_diffusion_ql_acts_with_the_online_denoiser_at_a_constant_rate_as_its_code(data, tmp_path):
+    """Diffusion-QL's code: lr_decay off by default, actions drawn by the online actor (the EMA
+    copy only draws the target's a'). DQS's own defaults stay: cosine decay, EMA acting."""
+    ql = attach(DiffusionQL("DiffusionPolicy", Bandit(), dataset=data, policy_kwargs=TINY, seed=0), data)
+    dqs = attach(DQS("DiffusionPolicy", Bandit(), dataset=data, policy_kwargs=TINY, seed=0), data)
+    assert ql.policy.acting_denoiser is ql.actor and dqs.policy.acting_denoiser is dqs.ema_actor
+    for model in (ql, dqs):
+        model._total_timesteps = 100
+        model.num_timesteps = 50  # half-way: the cosine schedule is at half the rate
+        model.train(1, batch_size=64)
+    assert ql.actor.optimizer.param_groups[0]["lr"] == pytest.approx(3e-4)
+    assert dqs.actor.optimizer.param_groups[0]["lr"] == pytest.approx(1.5e-4, rel=0.05)
+    # The online denoiser really acts: perturbing the EMA copy leaves the actions unchanged.
+    obs = np.zeros((4, 2), np.float32)
+    before = ql.predict(obs, deterministic=True)[0]
+    with th.no_grad():
+        for p in ql.ema_actor.parameters():
+            p.add_(1.0)
+    assert np.array_equal(ql.predict(obs, deterministic=True)[0], before)
+    ql.save(tmp_path / "ql.zip")
+    assert DiffusionQL.load(tmp_path / "ql.zip").policy.act_with_ema is False
+
+
 def test_ema_and_target_updates_after_k_steps(data):
     model = attach(
         DQS(

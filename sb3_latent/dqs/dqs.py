@@ -72,6 +72,7 @@ class DQS(OfflineAlgorithm):
     :param candidate_selection: ``"softmax"`` (draw from softmax(min Q / T)) or ``"argmax"``.
     :param selection_temperature: Softmax temperature for ``candidate_selection="softmax"``.
     :param action_noise_scale: Scale of the initial noise when acting (0.5 as the DQS code).
+    :param act_with_ema: Act with the EMA denoiser (DQS code) or the online one (Diffusion-QL code).
     :param eta: Weight of L_q (the paper's alpha; 1.0 locomotion, 0.005 kitchen).
     :param q_guidance: ``"late"``, ``"late_as_published"``, ``"full"`` or ``"none"`` (see above).
     :param late_fraction: n = int(late_fraction * T) for the late variants (0.4: n = 2 of 5).
@@ -134,6 +135,7 @@ class DQS(OfflineAlgorithm):
         candidate_selection: str = "softmax",
         selection_temperature: float = 1.0,
         action_noise_scale: float = 0.5,
+        act_with_ema: bool = True,
         eta: float = 1.0,
         q_guidance: str = "late",
         late_fraction: float = 0.4,
@@ -212,6 +214,7 @@ class DQS(OfflineAlgorithm):
             candidate_selection=candidate_selection,
             selection_temperature=selection_temperature,
             action_noise_scale=action_noise_scale,
+            act_with_ema=act_with_ema,
             critic_layer_norm=critic_layer_norm,
         )
         optimizer_kwargs = dict(self.policy_kwargs.get("optimizer_kwargs") or {})

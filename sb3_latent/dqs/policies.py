@@ -99,7 +99,7 @@ class DiffusionPolicy(BasePolicy):
     Observations are z-scored inside the policy by ``obs_normalizer`` (buffers saved in the
     state dict, set from the dataset by :meth:`DQS.set_dataset`).
 
-    Acting (``_predict``): the EMA denoiser draws ``n_action_candidates`` actions per observation
+    Acting (``_predict``): the EMA denoiser (the online one with ``act_with_ema=False``) draws ``n_action_candidates`` actions per observation
     in one batched chain (initial noise scaled by ``action_noise_scale``), the target critics score
     them by min(Q1', Q2'), and ``candidate_selection`` picks one: ``"softmax"`` draws from
     softmax(min Q / ``selection_temperature``) (both reference codes, temperature 1) and
@@ -124,6 +124,8 @@ class DiffusionPolicy(BasePolicy):
     :param candidate_selection: ``"softmax"`` or ``"argmax"`` over min(Q1', Q2') of the candidates.
     :param selection_temperature: Softmax temperature (in units of the scaled Q values).
     :param action_noise_scale: Scale of the initial noise when acting (DQS code 0.5, Diffusion-QL 1).
+    :param act_with_ema: Act with the EMA denoiser (DQS code) or the online one (Diffusion-QL code;
+        its EMA copy only draws the critic target's a').
     :param deterministic_seed: Seed of the acting noise when ``deterministic=True``.
     :param critic_lr_schedule: Learning-rate schedule of the critics; default ``lr_schedule``.
     :param optimizer_class: Denoiser optimizer, AdamW as in the DQS code.
@@ -157,6 +159,7 @@ class DiffusionPolicy(BasePolicy):
         candidate_selection: str = "softmax",
         selection_temperature: float = 1.0,
         action_noise_scale: float = 0.5,
+        act_with_ema: bool = True,
         deterministic_seed: int = 0,
         critic_lr_schedule: Schedule | None = None,
         optimizer_class: type[th.optim.Optimizer] = th.optim.AdamW,
@@ -191,6 +194,7 @@ class DiffusionPolicy(BasePolicy):
         self.n_action_candidates = n_action_candidates
         self.candidate_selection, self.selection_temperature = candidate_selection, selection_temperature
         self.action_noise_scale = action_noise_scale
+        self.act_with_ema = act_with_ema
         self.deterministic_seed = deterministic_seed
         self._generators: dict[th.device, th.Generator] = {}
         self.critic_optimizer_class = critic_optimizer_class
@@ -240,6 +244,7 @@ class DiffusionPolicy(BasePolicy):
                 "candidate_selection": self.candidate_selection,
                 "selection_temperature": self.selection_temperature,
                 "action_noise_scale": self.action_noise_scale,
+                "act_with_ema": self.act_with_ema,
                 "deterministic_seed": self.deterministic_seed,
                 "lr_schedule": self._dummy_schedule,
                 "optimizer_class": self.optimizer_class,
@@ -266,15 +271,21 @@ class DiffusionPolicy(BasePolicy):
             self._generators[device] = th.Generator(device=device)
         return self._generators[device].manual_seed(self.deterministic_seed)
 
+    @property
+    def acting_denoiser(self) -> NoisePredictor:
+        """The denoiser that acts: the EMA copy, or the online one with ``act_with_ema=False``."""
+        return self.ema_actor if self.act_with_ema else self.actor
+
     def _draw_candidates(
         self, obs: th.Tensor, n_candidates: int, deterministic: bool
     ) -> tuple[th.Tensor, th.Tensor, th.Generator | None]:
         """Raw observations (B, ...) -> (normalised obs (B, obs_dim), EMA-denoiser samples
-        (B, n_candidates, action_dim) in [-1, 1], the generator drawn from: None for torch's global RNG)."""
+        (B, n_candidates, action_dim) in [-1, 1] from :attr:`acting_denoiser`, the generator drawn from: None
+        for torch's global RNG)."""
         s = self.obs_normalizer(obs.float().reshape(obs.shape[0], -1))
         generator = self._generator(s.device, deterministic)
         actions = self.diffusion.sample(
-            self.ema_actor, s, n_candidates=n_candidates, noise_scale=self.action_noise_scale, generator=generator
+            self.acting_denoiser, s, n_candidates=n_candidates, noise_scale=self.action_noise_scale, generator=generator
         )
         return s, actions, generator
 

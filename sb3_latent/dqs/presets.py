@@ -18,8 +18,11 @@ class DiffusionQL(DQS):
 
     Differs from DQS's defaults in: ``q_guidance="full"`` (backprop through the whole chain
     from noise), ``schedule="vp"``, plain Mish critics (``critic_layer_norm=False``), Polyak
-    targets, Adam for the denoiser (``weight_decay=0``), initial acting noise 1. Every
-    :class:`DQS` argument can still be passed.
+    targets, Adam for the denoiser (``weight_decay=0``), initial acting noise 1, and, as its
+    reference code runs: a constant learning rate (``lr_decay=None``: its ``--lr_decay`` is off by
+    default, and when on it stepped a no-op schedule) and acting with the online denoiser
+    (``act_with_ema=False``: its EMA copy only draws the critic target's a'). Every :class:`DQS`
+    argument can still be passed.
     """
 
     def __init__(
@@ -31,6 +34,8 @@ class DiffusionQL(DQS):
         target_update: str | None = "polyak",
         weight_decay: float = 0.0,
         action_noise_scale: float = 1.0,
+        lr_decay: str | None = None,
+        act_with_ema: bool = False,
         **kwargs: Any,
     ):
         super().__init__(
@@ -41,6 +46,8 @@ class DiffusionQL(DQS):
             target_update=target_update,
             weight_decay=weight_decay,
             action_noise_scale=action_noise_scale,
+            lr_decay=lr_decay,
+            act_with_ema=act_with_ema,
             **kwargs,
         )
 

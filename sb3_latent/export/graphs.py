@@ -216,7 +216,7 @@ class DiffusionGraph(PolicyGraph):
       the softmax draw is ``argmax(softmax(minQ / temperature) / selection_noise)``, which is how
       ``torch.multinomial`` draws one sample (the Gumbel-max trick; ``-log(U)`` for U ~ U(0, 1)).
 
-    Output ``actions`` (B, action_dim) in env units. The EMA denoiser samples, the target critics
+    Output ``actions`` (B, action_dim) in env units. The acting denoiser (EMA or online) samples, the target critics
     score by min(Q1', Q2'), as ``DiffusionPolicy._predict``; :func:`~sb3_latent.export.noise.predict_noise`
     gives the noise ``predict(obs, deterministic=True)`` uses.
     """
@@ -224,7 +224,7 @@ class DiffusionGraph(PolicyGraph):
     def __init__(self, policy: DiffusionPolicy, algorithm: str):
         super().__init__(flat_obs_dim(policy), _action_box(policy), algorithm)
         self.normalizer, self.denoiser, self.critic = (
-            policy.obs_normalizer, policy.ema_actor, StackedCritic(policy.critic_target)
+            policy.obs_normalizer, policy.acting_denoiser, StackedCritic(policy.critic_target)
         )
         diffusion = policy.diffusion
         self.n_steps, self.n_candidates = int(diffusion.n_steps), int(policy.n_action_candidates)
