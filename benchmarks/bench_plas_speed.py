@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import copy
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import gymnasium as gym
@@ -79,24 +80,31 @@ def _mlp(inp: int, out: int, hidden: list[int], tanh: bool = False) -> th.nn.Seq
     return th.nn.Sequential(*layers)
 
 
-def plain_loop(data, cvae, steps: int) -> float:
-    """The reference PLAS update as a bare PyTorch loop (TD3 + BCQ-style soft clipped double Q)."""
+def make_plain_step(data, cvae, batch_size: int = BATCH, device: th.device | str = "cpu") -> Callable[[], None]:
+    """One gradient step of the reference PLAS update as a bare PyTorch closure (TD3 + BCQ-style soft
+    clipped double Q), with the data already in tensors on ``device``; sizes follow ``data`` and ``cvae``."""
     th.manual_seed(0)
-    actor = _mlp(OBS_DIM, 2 * ACT_DIM, [400, 300], tanh=True)
-    q1, q2 = _mlp(OBS_DIM + ACT_DIM, 1, [400, 300]), _mlp(OBS_DIM + ACT_DIM, 1, [400, 300])
+    obs_dim, act_dim, n = data.observations.shape[1], data.actions.shape[1], len(data)
+    cvae = cvae.to(device)
+    max_latent = 2.0  # the reference's latent bound: actor tanh in [-1, 1] times 2
+    actor = _mlp(obs_dim, cvae.latent_dim, [400, 300], tanh=True).to(device)
+    q1, q2 = (_mlp(obs_dim + act_dim, 1, [400, 300]).to(device) for _ in range(2))
     actor_t, q1_t, q2_t = copy.deepcopy(actor), copy.deepcopy(q1), copy.deepcopy(q2)
     actor_opt = th.optim.Adam(actor.parameters(), lr=1e-4)
     critic_opt = th.optim.Adam([*q1.parameters(), *q2.parameters()], lr=1e-3)
-    obs, act, next_obs = (th.as_tensor(x) for x in (data.observations, data.scaled_actions(), data.next_observations))
-    rew, done = th.as_tensor(data.rewards)[:, None], th.as_tensor(data.terminations, dtype=th.float32)[:, None]
+    obs, act, next_obs = (
+        th.as_tensor(x, device=device) for x in (data.observations, data.scaled_actions(), data.next_observations)
+    )
+    rew = th.as_tensor(data.rewards, device=device)[:, None]
+    done = th.as_tensor(data.terminations, dtype=th.float32, device=device)[:, None]
     critic_p, critic_tp = [*q1.parameters(), *q2.parameters()], [*q1_t.parameters(), *q2_t.parameters()]
     actor_p, actor_tp = list(actor.parameters()), list(actor_t.parameters())
 
     def step() -> None:
-        idx = th.randint(N, (BATCH,))
+        idx = th.randint(n, (batch_size,), device=device)
         s, a, s2, r, d = obs[idx], act[idx], next_obs[idx], rew[idx], done[idx]
         with th.no_grad():
-            x2 = th.cat([s2, cvae.decode(s2, 2.0 * actor_t(s2))], 1)
+            x2 = th.cat([s2, cvae.decode(s2, max_latent * actor_t(s2))], 1)
             t1, t2 = q1_t(x2), q2_t(x2)
             y = r + (1 - d) * 0.99 * (0.75 * th.min(t1, t2) + 0.25 * th.max(t1, t2))
         x = th.cat([s, a], 1)
@@ -105,7 +113,7 @@ def plain_loop(data, cvae, steps: int) -> float:
         critic_loss.backward()
         critic_opt.step()
         critic_loss.item()  # SB3 logs the loss each step; so does this loop
-        actor_loss = -q1(th.cat([s, cvae.decode(s, 2.0 * actor(s))], 1)).mean()
+        actor_loss = -q1(th.cat([s, cvae.decode(s, max_latent * actor(s))], 1)).mean()
         actor_opt.zero_grad()
         actor_loss.backward()
         actor_opt.step()
@@ -114,6 +122,12 @@ def plain_loop(data, cvae, steps: int) -> float:
             th._foreach_lerp_(critic_tp, critic_p, 0.005)
             th._foreach_lerp_(actor_tp, actor_p, 0.005)
 
+    return step
+
+
+def plain_loop(data, cvae, steps: int) -> float:
+    """Steps/s of :func:`make_plain_step` on the CPU, after 20 warm-up steps."""
+    step = make_plain_step(data, cvae)
     for _ in range(20):
         step()
     t0 = time.perf_counter()

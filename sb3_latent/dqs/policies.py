@@ -30,7 +30,8 @@ class TwinCritic(nn.Module):
 
     Weights are stored as (n_critics, out, in): one ``baddbmm`` per layer serves every critic
     (``fused=True``, fewer kernel launches: the default on CUDA), or a loop of ``F.linear``
-    over the critics (``fused=False``: on CPU, MKL's GEMM beats its batched GEMM at these sizes).
+    over the critics (``fused=False``, the CPU default: on one CPU thread both run at the same
+    speed, ``benchmarks/results/compile_cpu.md``).
     Both give the same values from the same weights; Polyak updates touch a handful of tensors.
 
     :return: of :meth:`forward`: Q values (n_critics, B, 1).
