@@ -4,6 +4,8 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH_VERSION ?= 2.13.0
+# d3rlpy for the peers extra: installed with --no-deps (its requirements pin gymnasium==1.0.0)
+D3RLPY_VERSION ?= 2.8.1
 # Where a machine without CUDA gets the CPU build of torch when no local wheel is at hand.
 TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
 DATASET ?= sb3-latent/hopper/mixed-v0
@@ -33,7 +35,8 @@ $(VENV)/.installed: pyproject.toml $(VENV)/.torch
 	touch $@
 
 $(VENV)/.installed-dev: pyproject.toml $(VENV)/.torch
-	$(BIN)/pip install -e ".[dev,robotics,distributed,zoo,export,parquet]"
+	$(BIN)/pip install -e ".[dev,robotics,distributed,zoo,export,parquet,peers]"
+	$(BIN)/pip install --no-deps "d3rlpy==$(D3RLPY_VERSION)"
 	touch $@ $(VENV)/.installed
 
 install: $(VENV)/.installed

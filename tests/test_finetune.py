@@ -151,6 +151,14 @@ def test_finetune_steps_the_env_and_grows_the_buffer(pendulum_id, tmp_path):
     bc.learn(5)
 
 
+def test_a_relative_save_dir_keeps_the_online_dataset_where_it_says(pendulum_id, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # `sb3-latent benchmark -f logs/...` runs fine-tunes in relative folders
+    data = sd.load(pendulum_id)
+    sb3_latent.finetune(_td3(data), data.make_env(), data, 210, save_dir="runs/ft", seed=0)  # one episode ends at 200
+    online = load_online_data(tmp_path / "runs" / "ft")
+    assert len(online) == 210 and online.episode_lengths.tolist() == [200, 10]
+
+
 def test_bad_settings_are_refused_before_any_step(pendulum_id):
     data = sd.load(pendulum_id)
     model = _td3(data)

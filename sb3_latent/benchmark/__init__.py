@@ -7,6 +7,16 @@ with the machine's cores by default, on a cluster when given an address. A cell 
 
     sb3-latent benchmark --algos plas bc td3 --datasets sb3-latent/hopper/mixed-v0 --seeds 0 1 2 \\
         --n-timesteps 20000 -f logs/bench --out benchmarks/results/grid
+
+With ``--finetune N`` every cell trains offline, then fine-tunes online for N env steps
+(``sb3-latent finetune``); the table has the offline score, the dip (the lowest evaluation in the
+first quarter of the N steps minus the offline score) and the final score, the curves are against
+env steps. ``n_timesteps=0`` gives a variant no offline training, so SAC from scratch is a cell
+too; ``finetune.KEY=VALUE`` is a variant's own fine-tuning setting:
+
+    sb3-latent benchmark --algos plas td3 sac_data=sac:n_timesteps=0 \\
+        sac_scratch=sac:n_timesteps=0,normalize_observations=False,finetune.learning_starts=1000,finetune.offline_fraction=0 \\
+        --datasets sb3-latent/hopper/mixed-v0 --n-timesteps 3000 --finetune 10000
 """
 
 from __future__ import annotations
@@ -22,10 +32,14 @@ _LAZY = {
     "AlgoSpec": "grid",
     "Cell": "grid",
     "CellResult": "grid",
+    "FinetunePlan": "grid",
     "find_done": "grid",
+    "find_finetune_done": "grid",
     "run_cell": "grid",
     "run_grid": "grid",
     "aggregate": "report",
+    "aggregate_online": "online",
+    "online_markdown": "online",
     "to_markdown": "report",
     "to_csv": "report",
     "plot_learning_curves": "report",

@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from sb3_latent import benchmark
-from sb3_latent.cli_utils import HelpFormatter
+from sb3_latent.cli_utils import HelpFormatter, print_error
+from sb3_latent.zoo.cli import _int_at_least
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -23,17 +24,33 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--algos", nargs="+", required=True,
         help="algorithm names as for `sb3-latent train --algo`, or labelled variants LABEL=ALGO:key=value,... "
-        "(e.g. plas_latent=plas:variant=latent_critic)",
+        "(e.g. plas_latent=plas:variant=latent_critic); d3rlpy:td3plusbc, d3rlpy:iql, d3rlpy:plas, d3rlpy:cql are "
+        "d3rlpy's algorithms on the same data, budget and evaluation (the peers extra: see sb3_latent.peers)",
     )
     p.add_argument("--datasets", nargs="+", required=True, help="Minari dataset ids")
     add_grid_flags(p, "logs/benchmark", "benchmarks/results/grid")
+    p.add_argument(
+        "--finetune", type=_int_at_least(1), default=None, metavar="N",
+        help="fine-tune grid: after its offline training every cell fine-tunes online for N env steps "
+        "(sb3-latent finetune); unset: offline training only",
+    )  # fmt: skip
+    p.add_argument(
+        "--finetune-eval-freq", type=_int_at_least(1), default=None, metavar="N",
+        help="with --finetune: evaluate every N env steps; unset: a tenth of the budget, so the first quarter "
+        "(where the dip is measured) has two evaluations",
+    )  # fmt: skip
+    p.add_argument(
+        "--finetune-hyperparams", nargs="*", default=[], metavar="KEY:VALUE",
+        help="with --finetune: fine-tuning settings of every cell (sb3-latent finetune --hyperparams); a variant's "
+        "own finetune.KEY=VALUE win",
+    )  # fmt: skip
     p.set_defaults(func=_run_benchmark)
 
 
 def add_grid_flags(p: argparse.ArgumentParser, log_default: str, out_default: str) -> None:
     """The flags every grid command shares (seeds, budget, folders, train options, Ray resources)."""
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
-    p.add_argument("--n-timesteps", type=int, required=True, help="gradient steps per run")
+    p.add_argument("--n-timesteps", type=int, required=True, help="gradient steps per run (offline)")
     p.add_argument("-f", "--log-folder", default=log_default, help="where the run folders go")
     p.add_argument("--out", default=out_default, help="where the tables and PNGs go")
     p.add_argument("--eval-freq", type=int, default=None, help="passed to train (gradient steps)")
@@ -64,16 +81,60 @@ def grid_call(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     return extra, ray_kwargs
 
 
+def finetune_plan(args: argparse.Namespace, specs: Sequence[Any]) -> Any:
+    """The grid's :class:`~sb3_latent.benchmark.grid.FinetunePlan` from the ``--finetune*`` flags (None without ``--finetune``).
+
+    :param specs: the grid's :class:`~sb3_latent.benchmark.grid.AlgoSpec`, whose ``finetune.*`` settings are checked too.
+    :raises ValueError: a ``--finetune-*`` flag or a variant's ``finetune.*`` key without ``--finetune``,
+        or a fine-tuning setting that ``sb3-latent finetune`` would refuse (checked before any cell runs).
+    """
+    from sb3_latent.benchmark.grid import FinetunePlan
+    from sb3_latent.finetune.settings import FinetuneSettings
+    from sb3_latent.zoo.config import parse_hyperparams_arg
+
+    with_settings = [s.label for s in specs if s.finetune_hyperparams]
+    if args.finetune is None:
+        given = ["--finetune-eval-freq"] * (args.finetune_eval_freq is not None)
+        given += ["--finetune-hyperparams"] * bool(args.finetune_hyperparams)
+        given += [f"the finetune.* keys of {', '.join(with_settings)}"] * bool(with_settings)
+        if given:
+            raise ValueError(f"{' and '.join(given)} set how cells fine-tune: add --finetune N (env steps).")
+        return None
+    try:
+        grid_settings = parse_hyperparams_arg(args.finetune_hyperparams)
+    except ValueError as exc:
+        raise ValueError(str(exc).replace("--hyperparams", "--finetune-hyperparams", 1)) from None
+    for spec in specs:  # an unknown key or a bad value: one line now, not a failed cell per seed later
+        own = parse_hyperparams_arg([f"{k}:{v}" for k, v in spec.finetune_hyperparams])
+        FinetuneSettings.from_dict({**grid_settings, **own})
+    eval_freq = args.finetune_eval_freq or max(1, args.finetune // 10)
+    extra = ["--eval-freq", str(eval_freq), "--device", args.device]
+    if args.eval_episodes is not None:
+        extra += ["--eval-episodes", str(args.eval_episodes)]
+    if args.finetune_hyperparams:
+        extra += ["--hyperparams", *args.finetune_hyperparams]
+    return FinetunePlan(args.finetune, tuple(extra))
+
+
 def _run_benchmark(args: argparse.Namespace) -> int:
-    """Run ``sb3-latent benchmark``: the grid, then its report; exit code 1 when a cell failed."""
-    from sb3_latent.benchmark.grid import run_grid
+    """Run ``sb3-latent benchmark``: the grid, then its report; exit code 1 when a cell failed, 2 on bad input."""
+    from sb3_latent.benchmark.grid import AlgoSpec, run_grid
     from sb3_latent.benchmark.report import write_report
+    from sb3_latent.finetune.settings import FinetuneError
+    from sb3_latent.zoo.config import ConfigError
 
     extra, ray_kwargs = grid_call(args)
+    try:
+        specs = [AlgoSpec.parse(a) for a in args.algos]
+        finetune = finetune_plan(args, specs)
+    except (ValueError, ConfigError, FinetuneError) as exc:
+        return print_error("benchmark", exc)
     t0 = time.perf_counter()
-    results = run_grid(args.algos, args.datasets, args.seeds, args.n_timesteps, args.log_folder, extra, **ray_kwargs)
+    results = run_grid(specs, args.datasets, args.seeds, args.n_timesteps, args.log_folder, extra, finetune=finetune,
+                       **ray_kwargs)  # fmt: skip
     files = write_report(results, args.out)
-    return print_outcome(results, files, "table_md", f"grid of {len(results)} cells", t0)
+    kind = "fine-tune grid" if finetune is not None else "grid"
+    return print_outcome(results, files, "table_md", f"{kind} of {len(results)} cells", t0)
 
 
 def print_outcome(results: Sequence[Any], files: Mapping[str, Path], table_key: str, counted: str, t0: float) -> int:

@@ -1,4 +1,7 @@
-"""The grid's report: one row per (dataset, algorithm) over seeds, as Markdown and CSV, curves and bars."""
+"""The grid's report: one row per (dataset, algorithm) over seeds, as Markdown and CSV, curves and bars.
+
+A fine-tune grid's rows and table are :mod:`sb3_latent.benchmark.online`'s; its curves are against env steps.
+"""
 
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ if TYPE_CHECKING:
     from sb3_latent.benchmark.grid import CellResult
 
 
-def _mean_std(values: list[float | None]) -> tuple[float, float]:
+def mean_std(values: list[float | None]) -> tuple[float, float]:
     """Mean and population std of the values that are not None (NaN, NaN when none is)."""
     arr = np.asarray([v for v in values if v is not None], dtype=np.float64)
     if arr.size == 0:
@@ -31,9 +34,9 @@ def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
     rows = []
     for (dataset, algo), group in groups.items():
         ok = [r.summary for r in group if r.status in ("done", "skipped")]
-        final = _mean_std([s.get("final_normalized_score") for s in ok])
-        best = _mean_std([s.get("best_normalized_score") for s in ok])
-        ret = _mean_std([s.get("final_return") for s in ok])
+        final = mean_std([s.get("final_normalized_score") for s in ok])
+        best = mean_std([s.get("best_normalized_score") for s in ok])
+        ret = mean_std([s.get("final_return") for s in ok])
         rows.append(
             {
                 "dataset": dataset,
@@ -46,8 +49,8 @@ def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
                 "best_score_std": best[1],
                 "final_return_mean": ret[0],
                 "final_return_std": ret[1],
-                "gradient_steps_per_s": _mean_std([s.get("gradient_steps_per_s") for s in ok])[0],
-                "wall_s": _mean_std([s.get("wall_s") for s in ok])[0],
+                "gradient_steps_per_s": mean_std([s.get("gradient_steps_per_s") for s in ok])[0],
+                "wall_s": mean_std([s.get("wall_s") for s in ok])[0],
                 "peak_memory_mb": max([s.get("peak_memory_mb") or 0.0 for s in ok], default=float("nan")),
             }
         )
@@ -80,8 +83,10 @@ def to_csv(rows: Sequence[dict[str, Any]], path: Path) -> Path:
 def plot_learning_curves(results: Sequence[CellResult], out_dir: Path) -> list[Path]:
     """One PNG per dataset, ``curves_<dataset slug>.png``: evaluation score per algorithm, mean +/- std over seeds.
 
-    The normalized score when every run on the dataset has one, else the mean return.
+    The normalized score when every run on the dataset has one, else the mean return; against
+    gradient steps, or env steps for a fine-tune grid (whose first evaluation, at step 0, is the offline score).
     """
+    online = any(r.online for r in results)
     from sb3_latent.zoo.plotting import plot_curves, read_curve
     from sb3_latent.zoo.runs import dataset_slug
 
@@ -95,7 +100,9 @@ def plot_learning_curves(results: Sequence[CellResult], out_dir: Path) -> list[P
         normalized = all(read_curve(run) is not None for group in runs.values() for run in group)
         curves = {algo: [read_curve(run, normalized) for run in group] for algo, group in runs.items()}
         ylabel = "normalized score" if normalized else "mean return"
-        paths.append(plot_curves(curves, out_dir / f"curves_{dataset_slug(dataset)}.png", title=dataset, ylabel=ylabel))
+        title, xlabel = (f"{dataset}: fine-tuning online", "env steps") if online else (dataset, "gradient steps")
+        path = out_dir / f"curves_{dataset_slug(dataset)}.png"
+        paths.append(plot_curves(curves, path, title=title, ylabel=ylabel, xlabel=xlabel))
     return paths
 
 
@@ -139,12 +146,20 @@ def plot_bars(rows: Sequence[dict[str, Any]], path: Path) -> Path:
 
 
 def write_report(results: Sequence[CellResult], out_dir: str | Path) -> dict[str, Path]:
-    """Write ``table.md``, ``table.csv``, ``failures.md``, the curves and the bar chart into ``out_dir``."""
+    """Write ``table.md``, ``table.csv``, ``failures.md``, the curves and the bar chart into ``out_dir``.
+
+    A fine-tune grid's results (``CellResult.online``) get its own table (:mod:`sb3_latent.benchmark.online`).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    rows = aggregate(results)
+    if any(r.online for r in results):
+        from sb3_latent.benchmark.online import aggregate_online, online_markdown
+
+        rows, table = aggregate_online(results), online_markdown
+    else:
+        rows, table = aggregate(results), to_markdown
     files = {"table_md": out / "table.md", "table_csv": out / "table.csv", "bars": out / "scores.png"}
-    files["table_md"].write_text(to_markdown(rows) + "\n")
+    files["table_md"].write_text(table(rows) + "\n")
     to_csv(rows, files["table_csv"])
     plot_bars(rows, files["bars"])
     for path in plot_learning_curves(results, out):

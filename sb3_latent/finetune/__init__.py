@@ -22,6 +22,7 @@ _LAZY = {
     "MixedReplayBuffer": "buffers",
     "TransitionJournal": "journal",
     "bc_as_td3": "adapt",
+    "early_dip": "run",
     "finetune": "loop",
     "finetune_run": "run",
     "load_online_data": "online_data",

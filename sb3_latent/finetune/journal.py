@@ -101,7 +101,8 @@ class OnlineDataset:
                  metadata: dict[str, Any]):  # fmt: skip
         from minari.dataset.minari_storage import MinariStorage
 
-        self.path = Path(path)
+        # absolute: Minari's storage joins the paths it globs onto its own data path (relative: doubled)
+        self.path = Path(path).resolve()
         shutil.rmtree(self.path, ignore_errors=True)
         self.path.mkdir(parents=True)
         self.storage = MinariStorage.new(self.path / "data", observation_space, action_space, env_spec=env_spec)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,8 @@ from sb3_latent.zoo.runs import (
 
 #: the fine-tuning settings of a run (:class:`FinetuneSettings` fields as given)
 FINETUNE_FILE = "finetune.yml"
+#: the share of the online budget in which ``summary.json``'s ``dip_*`` looks for the lowest evaluation
+DIP_WINDOW = 0.25
 
 
 @dataclass
@@ -115,13 +118,32 @@ def _evaluations(run_dir: Path) -> dict[str, list[float]]:
         return {name: [float(np.mean(r)) for r in ev[key]] for key, name in keys.items() if key in ev}
 
 
-def _scores(ev: dict[str, list[float]]) -> dict[str, float | None]:
+def early_dip(
+    timesteps: Sequence[int], values: Sequence[float], n_timesteps: int, window: float = DIP_WINDOW
+) -> float | None:
+    """How far the score first falls once online: the lowest evaluation early in the run minus the offline one.
+
+    :param timesteps: env step of each evaluation, the offline one (step 0) first.
+    :param values: the mean score (return or normalized score) of each evaluation.
+    :param n_timesteps: the run's online budget, env steps.
+    :param window: the share of the budget looked at: evaluations at ``0 < step <= window * n_timesteps``.
+    :return: their minimum minus ``values[0]`` (negative: fine-tuning first lost part of the offline
+        score); None without an evaluation at step 0 or one inside the window.
+    """
+    if not len(values) or timesteps[0] != 0:
+        return None
+    early = [v for t, v in zip(timesteps, values, strict=True) if 0 < t <= window * n_timesteps]
+    return min(early) - values[0] if early else None
+
+
+def _scores(ev: dict[str, list[float]], n_timesteps: int) -> dict[str, float | None]:
     out: dict[str, float | None] = {}
     for name in ("return", "normalized_score"):
         values = ev.get(name, [])
         starts = bool(values) and ev["timesteps"][0] == 0
         out.update({f"offline_{name}": values[0] if starts else None, f"final_{name}": values[-1] if values else None,
-                    f"best_{name}": max(values, default=None), f"min_{name}": min(values, default=None)})  # fmt: skip
+                    f"best_{name}": max(values, default=None), f"min_{name}": min(values, default=None),
+                    f"dip_{name}": early_dip(ev["timesteps"], values, n_timesteps) if values else None})  # fmt: skip
     return out
 
 
@@ -207,7 +229,8 @@ def finetune_run(args: FinetuneArgs | None = None, **kwargs: Any) -> dict[str, A
     summary = {
         "algo": folder_algo, "finetune_of": source_algo, "model_algo": loading_algo, "source_run": str(source),
         "dataset": dataset, "env": source_args.get("env_id"), "seed": seed, "n_timesteps": int(model.num_timesteps),
-        "gradient_steps": stats["gradient_steps"], **_scores(ev), "eval_timesteps": [int(t) for t in ev.get("timesteps", [])],
+        "gradient_steps": stats["gradient_steps"], **_scores(ev, int(model.num_timesteps)),
+        "eval_timesteps": [int(t) for t in ev.get("timesteps", [])],
         "n_eval_episodes": args.eval_episodes, "online_transitions": stats["online_transitions"],
         "online_episodes": stats["online_episodes"], "offline_transitions": stats["offline_transitions"],
         "online_dataset": ONLINE_DATASET_DIR, "online_dataset_id": online_dataset_id(run_dir),

@@ -1,4 +1,4 @@
-"""The one learning-curve plot: evaluation score against gradient steps, mean over seeds +/- one std.
+"""The one learning-curve plot: evaluation score against gradient (or env) steps, mean over seeds +/- one std.
 
 ``sb3-latent plot`` (:func:`plot_runs`) and the benchmark's per-dataset curves
 (:mod:`sb3_latent.benchmark`) both draw with :func:`plot_curves`.
@@ -36,6 +36,7 @@ def plot_curves(
     path: str | Path,
     title: str = "Evaluation during offline training",
     ylabel: str = "normalized score",
+    xlabel: str = "gradient steps",
 ) -> Path:
     """One line per group (its runs' mean, cut to the shortest run), band +/- one std over runs."""
     import matplotlib
@@ -55,7 +56,7 @@ def plot_curves(
         if len(curves) > 1:
             std = values.std(axis=0)
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-    ax.set_xlabel("gradient steps")
+    ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
