@@ -844,3 +844,29 @@ def test_the_last_line_says_when_the_final_model_collapsed():
     steady = _finish_message(Path("logs/r"), {"final_return": 19.9, "final_normalized_score": 14.0,
                                               "best_normalized_score": 14.7, "n_timesteps": 10})  # fmt: skip
     assert "far below" not in steady and steady.endswith("(best 14.7).")
+
+
+WALKER2D_COUNTERPART = {
+    "random": "simple",
+    "medium": "medium",
+    "medium-replay": "medium-replay",
+    "medium-expert": "expert",
+    "expert": "expert",
+}
+CPU_BUDGET_KEYS = {"n_timesteps", "cvae_n_timesteps", "cvae_hidden_sizes"}
+
+
+@pytest.mark.parametrize(
+    "algo", ["bc", "td3", "td3bc", "iql", "dqs", "diffusion_ql", "diffusion_bc", "plas", "plas_p"]
+)
+def test_walker2d_suite_entries_take_their_d4rl_counterparts_settings(algo):
+    """bench/walker2d/* (make_datasets.py --suite walker2d) = mujoco/walker2d/*'s settings at a CPU budget."""
+    from sb3_latent.zoo.config import default_config_path, load_config_file
+
+    entries = load_config_file(default_config_path(algo))
+    for split, counterpart in WALKER2D_COUNTERPART.items():
+        ours, theirs = entries[f"bench/walker2d/{split}-v0"], entries[f"mujoco/walker2d/{counterpart}-v0"]
+        assert ours["n_timesteps"] == 3e4
+        assert {k: v for k, v in ours.items() if k not in CPU_BUDGET_KEYS} == {
+            k: v for k, v in theirs.items() if k not in CPU_BUDGET_KEYS
+        }, split

@@ -52,3 +52,12 @@ sb3-latent/hopper/mixed-v0:
 # Datasets recorded by benchmarks/make_datasets.py (Hopper medium, HalfCheetah medium-replay-like), CPU budgets.
 bench/hopper/medium-v0: &bench {<<: *default, n_timesteps: !!float 3e4}
 bench/halfcheetah/mixed-v0: *bench
+
+# The Walker2d-v5 suite of `benchmarks/make_datasets.py --suite walker2d` (D4RL's five splits, made
+# here): each split takes its Minari/D4RL counterpart's settings (random: `simple`'s, expert and
+# medium-expert: `expert`'s, which are the medium-expert values), at the issue-15 grid's CPU budget.
+bench/walker2d/random-v0: {<<: *default, n_timesteps: !!float 3e4}
+bench/walker2d/medium-v0: {<<: *default, n_timesteps: !!float 3e4}
+bench/walker2d/medium-replay-v0: {<<: *default, n_timesteps: !!float 3e4}
+bench/walker2d/medium-expert-v0: {<<: *default, n_timesteps: !!float 3e4}
+bench/walker2d/expert-v0: {<<: *default, n_timesteps: !!float 3e4}
