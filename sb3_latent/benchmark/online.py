@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sb3_latent.benchmark.report import mean_std
+from sb3_latent.benchmark.report import group_cells, mean_std
 
 if TYPE_CHECKING:
     from sb3_latent.benchmark.grid import CellResult
@@ -31,12 +31,8 @@ def _steps(values: Sequence[Any]) -> str:
 
 def aggregate_online(results: Sequence[CellResult]) -> list[dict[str, Any]]:
     """One row per (dataset, algo) of a fine-tune grid: scores as mean and std over seeds (population std)."""
-    groups: dict[tuple[str, str], list[CellResult]] = {}
-    for r in results:
-        groups.setdefault((r.cell.dataset, r.cell.algo), []).append(r)
     rows = []
-    for (dataset, algo), group in groups.items():
-        ok = [r.summary for r in group if r.status in ("done", "skipped")]
+    for (dataset, algo), (group, ok) in group_cells(results).items():
         pretrained = [s for s in ok if s.get("offline_gradient_steps")]
         row: dict[str, Any] = {"dataset": dataset, "algo": algo, "seeds": len(ok), "failed": len(group) - len(ok)}
         row["offline_gradient_steps"] = _steps([s.get("offline_gradient_steps") for s in ok])

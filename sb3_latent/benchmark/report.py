@@ -26,14 +26,20 @@ def mean_std(values: list[float | None]) -> tuple[float, float]:
     return float(arr.mean()), float(arr.std())
 
 
-def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
-    """One row per (dataset, algo): scores as mean and std over seeds (population std, as papers report)."""
+def group_cells(
+    results: Sequence[CellResult],
+) -> dict[tuple[str, str], tuple[list[CellResult], list[dict[str, Any]]]]:
+    """(dataset, algo) -> (its cells, the summaries of those that finished), in the grid's order."""
     groups: dict[tuple[str, str], list[CellResult]] = {}
     for r in results:
         groups.setdefault((r.cell.dataset, r.cell.algo), []).append(r)
+    return {key: (group, [r.summary for r in group if r.status in ("done", "skipped")]) for key, group in groups.items()}
+
+
+def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
+    """One row per (dataset, algo): scores as mean and std over seeds (population std, as papers report)."""
     rows = []
-    for (dataset, algo), group in groups.items():
-        ok = [r.summary for r in group if r.status in ("done", "skipped")]
+    for (dataset, algo), (group, ok) in group_cells(results).items():
         final = mean_std([s.get("final_normalized_score") for s in ok])
         best = mean_std([s.get("best_normalized_score") for s in ok])
         ret = mean_std([s.get("final_return") for s in ok])
