@@ -25,6 +25,7 @@ from sb3_latent._lazy import lazy_getattr
 
 # - :mod:`~sb3_latent.benchmark.grid`: the cells and running them on Ray;
 # - :mod:`~sb3_latent.benchmark.report`: tables, CSV and plots of the results;
+# - :mod:`~sb3_latent.benchmark.aggregates`: IQM, bootstrap CIs, probability of improvement (rliable style);
 # - :mod:`~sb3_latent.benchmark.cli`: ``sb3-latent benchmark`` and the flags every grid command shares.
 
 #: public name -> module holding it; loaded on first use, so `sb3-latent --help` stays quick (no torch)
@@ -33,6 +34,7 @@ _LAZY = {
     "Cell": "grid",
     "CellResult": "grid",
     "FinetunePlan": "grid",
+    "collect_results": "grid",
     "find_done": "grid",
     "find_finetune_done": "grid",
     "run_cell": "grid",
@@ -40,6 +42,8 @@ _LAZY = {
     "aggregate": "report",
     "aggregate_online": "online",
     "online_markdown": "online",
+    "suite_markdown": "report",
+    "task_scores": "report",
     "to_markdown": "report",
     "to_csv": "report",
     "plot_learning_curves": "report",

@@ -44,6 +44,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="with --finetune: fine-tuning settings of every cell (sb3-latent finetune --hyperparams); a variant's "
         "own finetune.KEY=VALUE win",
     )  # fmt: skip
+    p.add_argument(
+        "--report-only", action="store_true",
+        help="run nothing: write the tables from the cells already finished under -f (the rest are counted as not run)",
+    )  # fmt: skip
+    p.add_argument(
+        "--baseline", default="td3bc", metavar="LABEL",
+        help="the algorithm suite.md gives every other algorithm's probability of improvement over",
+    )  # fmt: skip
     p.set_defaults(func=_run_benchmark)
 
 
@@ -118,7 +126,7 @@ def finetune_plan(args: argparse.Namespace, specs: Sequence[Any]) -> Any:
 
 def _run_benchmark(args: argparse.Namespace) -> int:
     """Run ``sb3-latent benchmark``: the grid, then its report; exit code 1 when a cell failed, 2 on bad input."""
-    from sb3_latent.benchmark.grid import AlgoSpec, run_grid
+    from sb3_latent.benchmark.grid import AlgoSpec, collect_results, run_grid
     from sb3_latent.benchmark.report import write_report
     from sb3_latent.finetune.settings import FinetuneError
     from sb3_latent.zoo.config import ConfigError
@@ -127,12 +135,17 @@ def _run_benchmark(args: argparse.Namespace) -> int:
     try:
         specs = [AlgoSpec.parse(a) for a in args.algos]
         finetune = finetune_plan(args, specs)
+        if args.report_only and finetune is not None:
+            raise ValueError("--report-only reads offline grids: drop --finetune, or rerun the fine-tune grid (it skips finished cells).")
     except (ValueError, ConfigError, FinetuneError) as exc:
         return print_error("benchmark", exc)
     t0 = time.perf_counter()
-    results = run_grid(specs, args.datasets, args.seeds, args.n_timesteps, args.log_folder, extra, finetune=finetune,
-                       **ray_kwargs)  # fmt: skip
-    files = write_report(results, args.out)
+    if args.report_only:
+        results = collect_results(specs, args.datasets, args.seeds, args.n_timesteps, args.log_folder)
+    else:
+        results = run_grid(specs, args.datasets, args.seeds, args.n_timesteps, args.log_folder, extra,
+                           finetune=finetune, **ray_kwargs)  # fmt: skip
+    files = write_report(results, args.out, baseline=args.baseline)
     kind = "fine-tune grid" if finetune is not None else "grid"
     return print_outcome(results, files, "table_md", f"{kind} of {len(results)} cells", t0)
 

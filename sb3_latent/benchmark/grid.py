@@ -124,7 +124,7 @@ class CellResult:
     """
 
     cell: Cell
-    status: str  # "done", "skipped" (already done) or "failed"
+    status: str  # "done", "skipped" (already done), "failed" or "missing" (not run: a report-only grid)
     run_dir: str | None = None
     summary: dict[str, Any] = field(default_factory=dict)
     log_path: str | None = None
@@ -296,4 +296,24 @@ def run_grid(
     finally:
         if started_here:
             ray.shutdown()
+    return results
+
+
+def collect_results(
+    algos: Sequence[str | AlgoSpec],
+    datasets: Sequence[str],
+    seeds: Sequence[int],
+    n_timesteps: int,
+    log_dir: str | Path,
+) -> list[CellResult]:
+    """The grid's cells as :func:`run_grid` would return them, without running any: finished ones
+    ``"skipped"`` with their summary, the rest ``"missing"`` (``sb3-latent benchmark --report-only``)."""
+    specs = [a if isinstance(a, AlgoSpec) else AlgoSpec.parse(a) for a in algos]
+    results = []
+    for cell in (Cell(a, d, s) for d in datasets for a in specs for s in seeds):
+        run = find_done(Path(log_dir), cell, cell.spec.n_timesteps(n_timesteps))
+        if run is None:
+            results.append(CellResult(cell, "missing"))
+        else:
+            results.append(CellResult(cell, "skipped", str(run), json.loads((run / "summary.json").read_text())))
     return results

@@ -1,4 +1,5 @@
-"""The grid's report: one row per (dataset, algorithm) over seeds, as Markdown and CSV, curves and bars.
+"""The grid's report: one row per (dataset, algorithm) over seeds, as Markdown and CSV, curves and bars,
+and across datasets the suite table with rliable-style aggregates (:mod:`sb3_latent.benchmark.aggregates`).
 
 A fine-tune grid's rows and table are :mod:`sb3_latent.benchmark.online`'s; its curves are against env steps.
 """
@@ -48,7 +49,8 @@ def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
                 "dataset": dataset,
                 "algo": algo,
                 "seeds": len(ok),
-                "failed": len(group) - len(ok),
+                "failed": sum(r.status == "failed" for r in group),
+                "missing": sum(r.status == "missing" for r in group),
                 "final_score_mean": final[0],
                 "final_score_std": final[1],
                 "best_score_mean": best[0],
@@ -69,12 +71,75 @@ def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
     lines = [head, "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         seeds = f"{r['seeds']}" + (f" ({r['failed']} failed)" if r["failed"] else "")
+        seeds += f" ({r['missing']} not run yet)" if r.get("missing") else ""
         lines.append(
             f"| {r['dataset']} | {r['algo']} | {r['final_score_mean']:.1f} ± {r['final_score_std']:.1f} "
             f"| {r['best_score_mean']:.1f} ± {r['best_score_std']:.1f} | {r['final_return_mean']:.0f} ± {r['final_return_std']:.0f} "
             f"| {r['gradient_steps_per_s']:.1f} | {r['wall_s']:.0f} | {r['peak_memory_mb']:.0f} | {seeds} |"
         )
     return "\n".join(lines)
+
+
+def task_scores(results: Sequence[CellResult], key: str = "final_normalized_score") -> dict[str, dict[str, list[float]]]:
+    """algo -> dataset -> the finished cells' ``key`` scores (one per seed), in the grid's order; Nones left out."""
+    scores: dict[str, dict[str, list[float]]] = {}
+    for (dataset, algo), (_, ok) in group_cells(results).items():
+        scores.setdefault(algo, {})[dataset] = [float(s[key]) for s in ok if s.get(key) is not None]
+    return scores
+
+
+def _ci(estimate: tuple[float, float, float]) -> str:
+    return f"{estimate[0]:.1f} [{estimate[1]:.1f}, {estimate[2]:.1f}]"
+
+
+def suite_markdown(results: Sequence[CellResult], baseline: str | None = "td3bc", reps: int = 2000) -> str:
+    """The suite's tables: final score per algorithm and dataset, aggregates with 95 % CIs, P(improvement) over ``baseline``.
+
+    Aggregates pool every seed of every dataset (an algorithm missing a dataset is left out of
+    them, and said so); CIs are percentile stratified-bootstrap intervals over ``reps`` replicates,
+    seeded, so the same runs give the same table.
+    """
+    from sb3_latent.benchmark.aggregates import aggregate_algos, probability_of_improvement
+
+    final, best = task_scores(results), task_scores(results, "best_normalized_score")
+    datasets = list(dict.fromkeys(r.cell.dataset for r in results))
+    planned = {key: len(group) for key, (group, _) in group_cells(results).items()}
+    lines = [
+        "Final normalized score, mean ± std over seeds (a cell with fewer finished seeds than planned says so):",
+        "",
+        "| algorithm | " + " | ".join(datasets) + " |",
+        "|---|" + "---|" * len(datasets),
+    ]
+    for algo, by_task in final.items():
+        cells = []
+        for dataset in datasets:
+            runs = by_task.get(dataset, [])
+            mean, std = mean_std(list(runs))
+            text = "-" if not runs else f"{mean:.1f} ± {std:.1f}"
+            expected = planned.get((dataset, algo), 0)
+            cells.append(text + (f" ({len(runs)} of {expected} seeds)" if runs and len(runs) < expected else ""))
+        lines.append(f"| {algo} | " + " | ".join(cells) + " |")
+    rows, left_out = aggregate_algos(final, reps=reps)
+    best_rows = {r.algo: r for r in aggregate_algos(best, reps=reps)[0]}
+    lines += [
+        "",
+        "Across datasets and seeds (every run's score pooled; 95 % stratified-bootstrap CIs, rliable style):",
+        "",
+        "| algorithm | runs | IQM final | mean final | median final | IQM best |",
+        "|---|---:|---|---|---|---|",
+    ]
+    for r in rows:
+        iqm_best = _ci(best_rows[r.algo].iqm) if r.algo in best_rows else "-"
+        lines.append(f"| {r.algo} | {r.n_runs} | {_ci(r.iqm)} | {_ci(r.mean)} | {_ci(r.median)} | {iqm_best} |")
+    if left_out:
+        lines += ["", f"Not aggregated (a dataset without a finished run): {', '.join(left_out)}."]
+    complete = {r.algo for r in rows}
+    if baseline in complete and len(complete) > 1:
+        lines += ["", f"Probability of improvement over {baseline} (final scores; 0.5 = no difference):", "",
+                  "| algorithm | P(algorithm > " + baseline + ") |", "|---|---|"]  # fmt: skip
+        for algo in (a for a in final if a in complete and a != baseline):
+            lines.append(f"| {algo} | {_ci(tuple(100 * v for v in probability_of_improvement(final[algo], final[baseline], reps=reps)))} % |")
+    return "\n".join(lines) + "\n"
 
 
 def to_csv(rows: Sequence[dict[str, Any]], path: Path) -> Path:
@@ -151,10 +216,12 @@ def plot_bars(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     return save_figure(fig, path)
 
 
-def write_report(results: Sequence[CellResult], out_dir: str | Path) -> dict[str, Path]:
+def write_report(results: Sequence[CellResult], out_dir: str | Path, baseline: str | None = "td3bc") -> dict[str, Path]:
     """Write ``table.md``, ``table.csv``, ``failures.md``, the curves and the bar chart into ``out_dir``.
 
-    A fine-tune grid's results (``CellResult.online``) get its own table (:mod:`sb3_latent.benchmark.online`).
+    An offline grid with normalized scores also gets ``suite.md`` (:func:`suite_markdown`, with
+    ``baseline`` for the probability of improvement). A fine-tune grid's results
+    (``CellResult.online``) get its own table (:mod:`sb3_latent.benchmark.online`).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -168,6 +235,9 @@ def write_report(results: Sequence[CellResult], out_dir: str | Path) -> dict[str
     files["table_md"].write_text(table(rows) + "\n")
     to_csv(rows, files["table_csv"])
     plot_bars(rows, files["bars"])
+    if not any(r.online for r in results) and any(runs for by in task_scores(results).values() for runs in by.values()):
+        files["suite_md"] = out / "suite.md"
+        files["suite_md"].write_text(suite_markdown(results, baseline))
     for path in plot_learning_curves(results, out):
         files[path.stem] = path
     failed = [r for r in results if r.status == "failed"]
