@@ -102,6 +102,7 @@ def test_report_only_tables_the_finished_cells_and_counts_the_rest(tmp_path, cap
     table = (out / "table.md").read_text()
     assert "| ds/a-v0 | bc | 12.5 ± 0.0 | 20.0 ± 0.0 |" in table and "1 (1 not run yet)" in table
     assert "| bc | 12.5 ± 0.0 (1 of 2 seeds) |" in (out / "suite.md").read_text()
+    assert (out / "aggregates.png").stat().st_size > 0
     assert not (tmp_path / "logs" / "benchmark_logs").exists()  # nothing ran
     code = main(["benchmark", "--algos", "bc", "--datasets", "ds/a-v0", "--n-timesteps", "100", "--finetune", "10",
                  "-f", str(tmp_path / "logs"), "--out", str(out), "--report-only"])  # fmt: skip

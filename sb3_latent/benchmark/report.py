@@ -216,6 +216,23 @@ def plot_bars(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     return save_figure(fig, path)
 
 
+def plot_aggregates(results: Sequence[CellResult], path: Path, reps: int = 2000) -> Path:
+    """rliable's interval-estimate plot: IQM and mean of the final scores per algorithm, 95 % bootstrap CIs as bars."""
+    from sb3_latent.benchmark.aggregates import aggregate_algos
+
+    rows, _ = aggregate_algos(task_scores(results), reps=reps)
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(8, 0.4 * max(3, len(rows)) + 1), sharey=True)
+    y = np.arange(len(rows))
+    for ax, name in zip(axes, ("iqm", "mean"), strict=True):
+        est = np.array([getattr(r, name) for r in rows]).reshape(-1, 3)
+        ax.barh(y, est[:, 2] - est[:, 1], left=est[:, 1], height=0.6, alpha=0.5)
+        ax.plot(est[:, 0], y, "k|", markersize=12)
+        ax.set(xlabel=f"{'IQM' if name == 'iqm' else 'mean'} final normalized score")
+    axes[0].set_yticks(y, [r.algo for r in rows])
+    return save_figure(fig, path)
+
+
 def write_report(results: Sequence[CellResult], out_dir: str | Path, baseline: str | None = "td3bc") -> dict[str, Path]:
     """Write ``table.md``, ``table.csv``, ``failures.md``, the curves and the bar chart into ``out_dir``.
 
@@ -238,6 +255,7 @@ def write_report(results: Sequence[CellResult], out_dir: str | Path, baseline: s
     if not any(r.online for r in results) and any(runs for by in task_scores(results).values() for runs in by.values()):
         files["suite_md"] = out / "suite.md"
         files["suite_md"].write_text(suite_markdown(results, baseline))
+        files["aggregates"] = plot_aggregates(results, out / "aggregates.png")
     for path in plot_learning_curves(results, out):
         files[path.stem] = path
     failed = [r for r in results if r.status == "failed"]
