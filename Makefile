@@ -10,6 +10,10 @@ D3RLPY_VERSION ?= 2.8.1
 TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
 DATASET ?= sb3-latent/hopper/mixed-v0
 ALGO ?= plas
+# The demo's gradient steps (PLAS: its TD3 stage, after the CVAE's 20k). 10k, not the bundled config's 30k:
+# in the benchmark grid both PLAS variants' 3 seeds stayed above the data's mean through 20k steps, and
+# 3 of the 6 runs fell below it by 30k (benchmarks/README.md, "suite grid").
+DEMO_STEPS ?= 10000
 
 .PHONY: demo test install install-dev lint bench clean
 
@@ -44,7 +48,7 @@ install-dev: $(VENV)/.installed-dev
 
 # The main job: PLAS trained offline on the bundled Hopper dataset (no download), then evaluated.
 demo: $(VENV)/.installed
-	$(BIN)/sb3-latent train --algo $(ALGO) --dataset $(DATASET)
+	$(BIN)/sb3-latent train --algo $(ALGO) --dataset $(DATASET) --n-timesteps $(DEMO_STEPS)
 
 test: $(VENV)/.installed-dev
 	$(BIN)/python -m pytest tests
