@@ -77,9 +77,10 @@ def test_suite_table_has_per_dataset_scores_aggregates_and_improvement_over_the_
         _cell("dqs", "ds/a-v0", 1, 0.0, status="missing"),
         _cell("dqs", "ds/b-v0", 0, 0.0, status="missing"),
     ]
+    results += [_cell(a, "ds/c-v0", 0, 0.0, status="missing") for a in ("td3bc", "plas")]  # not started yet
     text = suite_markdown(results, baseline="td3bc", reps=200)
-    assert "| plas | 6.0 ± 0.8 | 16.0 ± 0.8 |" in text  # seeds 5, 6, 7 and 15, 16, 17
-    assert "| dqs | 50.0 ± 0.0 (1 of 2 seeds) | - |" in text
+    assert "| plas | 6.0 ± 0.8 | 16.0 ± 0.8 | - |" in text  # seeds 5, 6, 7 and 15, 16, 17
+    assert "| dqs | 50.0 ± 0.0 (1 of 2 seeds) | - | - |" in text
     assert "Not aggregated (a dataset without a finished run): dqs." in text
     # plas beats td3bc in every pair of both datasets (5 > 2 at the least)
     assert "| plas | 100.0 [100.0, 100.0] % |" in text

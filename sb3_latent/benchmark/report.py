@@ -134,6 +134,7 @@ def suite_markdown(results: Sequence[CellResult], baseline: str | None = "td3bc"
     if left_out:
         lines += ["", f"Not aggregated (a dataset without a finished run): {', '.join(left_out)}."]
     complete = {r.algo for r in rows}
+    final = {algo: {t: runs for t, runs in by_task.items() if runs} for algo, by_task in final.items()}  # run tasks
     if baseline in complete and len(complete) > 1:
         lines += ["", f"Probability of improvement over {baseline} (final scores; 0.5 = no difference):", "",
                   "| algorithm | P(algorithm > " + baseline + ") |", "|---|---|"]  # fmt: skip
