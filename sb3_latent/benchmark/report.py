@@ -231,6 +231,7 @@ def plot_aggregates(results: Sequence[CellResult], path: Path, reps: int = 2000)
         ax.plot(est[:, 0], y, "k|", markersize=12)
         ax.set(xlabel=f"{'IQM' if name == 'iqm' else 'mean'} final normalized score")
     axes[0].set_yticks(y, [r.algo for r in rows])
+    axes[0].invert_yaxis()  # the suite table's order, top down
     return save_figure(fig, path)
 
 
