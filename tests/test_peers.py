@@ -62,6 +62,29 @@ def test_the_mdp_dataset_has_our_transitions_episode_by_episode_without_a_shift(
         assert not data.terminations.any() and data.n_episodes == 3
 
 
+def test_the_transition_table_gives_d3rlpys_own_batches_uniformly(d3rlpy, hopper_id):
+    from sb3_latent.peers.d3rlpy_data import TransitionTable, to_mdp_dataset
+
+    mdp = to_mdp_dataset(sd.load(hopper_id))
+    table = TransitionTable(mdp)
+    assert len(table) == mdp.transition_count
+    ends = np.flatnonzero(table.terminals[:, 0])
+    indices = np.concatenate([[0, 1, len(table) - 1], ends[:2], ends[:2] - 1])  # terminal rows and their neighbours
+    ours = table.batch(indices)
+    theirs = d3rlpy.dataset.TransitionMiniBatch.from_transitions(
+        [mdp.transition_picker(*mdp.buffer[int(i)]) for i in indices]
+    )
+    for field in ("observations", "actions", "rewards", "next_observations", "next_actions", "terminals", "intervals"):
+        a, b = getattr(ours, field), getattr(theirs, field)
+        assert a.dtype == b.dtype == np.float32 and a.shape == b.shape, field
+        np.testing.assert_array_equal(a, b, err_msg=field)
+    assert ours.terminals[3:5].all() and not ours.terminals[5:].any()
+    np.random.seed(3)  # what d3rlpy.seed seeds
+    drawn = np.random.randint(len(table), size=64)
+    np.random.seed(3)
+    np.testing.assert_array_equal(table.sample(64).observations, table.observations[drawn])  # uniform indices
+
+
 def test_a_broken_observation_chain_starts_a_new_d3rlpy_episode(d3rlpy):
     from sb3_latent.peers.d3rlpy_data import to_mdp_dataset
 

@@ -1,8 +1,10 @@
 """One d3rlpy run on our data, budget and evaluation, into an ordinary run folder (``python -m sb3_latent.peers``).
 
 :func:`train_d3rlpy` builds d3rlpy's algorithm (:func:`peer_settings`), trains it with d3rlpy's own
-update (``algo.update(dataset.sample_transition_batch(batch_size))``, d3rlpy's ``fit`` loop
-without its logging) on :func:`~sb3_latent.peers.d3rlpy_data.to_mdp_dataset`, and evaluates it every
+update (``algo.update(batch)``, d3rlpy's ``fit`` loop without its logging) on
+:func:`~sb3_latent.peers.d3rlpy_data.to_mdp_dataset`, its mini-batches drawn uniformly as d3rlpy's
+``sample_transition_batch`` draws them but gathered from a
+:class:`~sb3_latent.peers.d3rlpy_data.TransitionTable` (1.2-1.35x d3rlpy's TD3+BC steps/s on the CPU), and evaluates it every
 ``eval_freq`` gradient steps and at the end with our :class:`~sb3_latent.evaluation.OfflineEvalCallback`
 (through :class:`D3rlpyModel`, SB3's ``predict`` over d3rlpy's), in the env and with the seeds our
 runs use. The run folder is ``LOG_DIR/d3rlpy_NAME/<dataset slug>_<N>/`` with ``args.yml``,
@@ -55,6 +57,7 @@ from sb3_latent.data import OfflineData, load
 from sb3_latent.evaluation import OfflineEvalCallback, vec_env
 from sb3_latent.peers import D3RLPY_ALGOS, D3RLPY_PREFIX, folder_name
 from sb3_latent.peers.d3rlpy_data import (
+    TransitionTable,
     import_d3rlpy,
     min_max_action_scaler,
     return_based_reward_scaler,
@@ -345,6 +348,8 @@ def train_d3rlpy(
     )
     callback.init_callback(peer)  # type: ignore[arg-type]
 
+    # Cal-QL-like algorithms read returns-to-go from the batch's transitions: d3rlpy's own sampler for them
+    sample = mdp.sample_transition_batch if model.need_returns_to_go else TransitionTable(mdp).sample
     log_interval = eval_freq if 0 < eval_freq < 1000 else 1000
     batch_size = settings.config.batch_size
     losses: dict[str, list[float]] = defaultdict(list)
@@ -352,7 +357,7 @@ def train_d3rlpy(
     with tqdm(total=settings.total_steps, disable=no_progress, desc=algo) as bar:
         for step in range(1, settings.total_steps + 1):
             t0 = time.perf_counter()
-            for key, value in model.update(mdp.sample_transition_batch(batch_size)).items():
+            for key, value in model.update(sample(batch_size)).items():
                 losses[key].append(float(value))
             train_s += time.perf_counter() - t0
             bar.update(1)
