@@ -92,12 +92,15 @@ def _ci(estimate: tuple[float, float, float]) -> str:
     return f"{estimate[0]:.1f} [{estimate[1]:.1f}, {estimate[2]:.1f}]"
 
 
-def suite_markdown(results: Sequence[CellResult], baseline: str | None = "td3bc", reps: int = 2000) -> str:
+def suite_markdown(
+    results: Sequence[CellResult], baseline: str | None = "td3bc", reps: int = 2000, aggregates: Any = None
+) -> str:
     """The suite's tables: final score per algorithm and dataset, aggregates with 95 % CIs, P(improvement) over ``baseline``.
 
     Aggregates pool every seed of every dataset (an algorithm missing a dataset is left out of
     them, and said so); CIs are percentile stratified-bootstrap intervals over ``reps`` replicates,
-    seeded, so the same runs give the same table.
+    seeded, so the same runs give the same table. ``aggregates``: :func:`aggregate_algos` of the
+    final scores when the caller has them already (``write_report`` plots them too).
     """
     from sb3_latent.benchmark.aggregates import aggregate_algos, probability_of_improvement
 
@@ -119,7 +122,7 @@ def suite_markdown(results: Sequence[CellResult], baseline: str | None = "td3bc"
             expected = planned.get((dataset, algo), 0)
             cells.append(text + (f" ({len(runs)} of {expected} seeds)" if runs and len(runs) < expected else ""))
         lines.append(f"| {algo} | " + " | ".join(cells) + " |")
-    rows, left_out = aggregate_algos(final, reps=reps)
+    rows, left_out = aggregates if aggregates is not None else aggregate_algos(final, reps=reps)
     best_rows = {r.algo: r for r in aggregate_algos(best, reps=reps)[0]}
     lines += [
         "",
@@ -217,11 +220,11 @@ def plot_bars(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     return save_figure(fig, path)
 
 
-def plot_aggregates(results: Sequence[CellResult], path: Path, reps: int = 2000) -> Path:
-    """rliable's interval-estimate plot: IQM and mean of the final scores per algorithm, 95 % bootstrap CIs as bars."""
-    from sb3_latent.benchmark.aggregates import aggregate_algos
+def plot_aggregates(rows: Sequence[Any], path: Path) -> Path:
+    """rliable's interval-estimate plot: IQM and mean of the final scores per algorithm, 95 % bootstrap CIs as bars.
 
-    rows, _ = aggregate_algos(task_scores(results), reps=reps)
+    :param rows: the :class:`~sb3_latent.benchmark.aggregates.AlgoAggregate` s of the final scores.
+    """
     plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(8, 0.4 * max(3, len(rows)) + 1), sharey=True)
     y = np.arange(len(rows))
@@ -256,8 +259,11 @@ def write_report(results: Sequence[CellResult], out_dir: str | Path, baseline: s
     plot_bars(rows, files["bars"])
     if not any(r.online for r in results) and any(runs for by in task_scores(results).values() for runs in by.values()):
         files["suite_md"] = out / "suite.md"
-        files["suite_md"].write_text(suite_markdown(results, baseline))
-        files["aggregates"] = plot_aggregates(results, out / "aggregates.png")
+        from sb3_latent.benchmark.aggregates import aggregate_algos
+
+        aggregates = aggregate_algos(task_scores(results))  # the bootstrap once, for the table and the plot
+        files["suite_md"].write_text(suite_markdown(results, baseline, aggregates=aggregates))
+        files["aggregates"] = plot_aggregates(aggregates[0], out / "aggregates.png")
     for path in plot_learning_curves(results, out):
         files[path.stem] = path
     failed = [r for r in results if r.status == "failed"]
