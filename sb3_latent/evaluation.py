@@ -1,9 +1,9 @@
-"""The one evaluation routine: roll a policy out in its env, report return and normalized score."""
+"""The one evaluation routine: roll a policy out in its env, report return and normalized score; Monte-Carlo returns."""
 
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -109,6 +109,30 @@ def rollouts(
         returns.append(total)
         lengths.append(steps)
     return _result(returns, lengths, score_fn)
+
+
+def discounted_returns(
+    rewards: Sequence[float] | np.ndarray, gamma: float, terminated: bool = True, tail_value: float = 0.0
+) -> np.ndarray:
+    """Monte-Carlo returns ``G_t = sum_{k>=t} gamma^(k-t) r_k`` of one episode of T rewards.
+
+    An episode that ``terminated`` has nothing after its last step (G_T = 0). One cut by a time
+    limit (``terminated=False``) would have gone on: ``tail_value`` stands for the value of its
+    final state, ``G_T = tail_value`` (0 by default: then G_t is biased low by
+    ``gamma^(T-t) V(s_T)``, see :func:`tail_weights`).
+    """
+    r = np.asarray(rewards, dtype=np.float64).reshape(-1)
+    out = np.empty_like(r)
+    g = 0.0 if terminated else float(tail_value)
+    for t in range(len(r) - 1, -1, -1):
+        g = r[t] + gamma * g
+        out[t] = g
+    return out
+
+
+def tail_weights(length: int, gamma: float) -> np.ndarray:
+    """``gamma^(T-t)`` for t = 0..T-1: the weight in G_t of what a truncated episode did not see."""
+    return gamma ** (length - np.arange(length, dtype=np.float64))
 
 
 def episode_success(info: dict[str, Any], reached: bool = False) -> bool | None:

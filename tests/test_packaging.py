@@ -21,3 +21,18 @@ def test_every_subpackage_is_listed_in_pyproject():
     assert on_disk <= listed, f"add {sorted(on_disk - listed)} to [tool.setuptools] packages"
     assert config["package-dir"]["sb3_latent.zoo_configs"] == "zoo_configs"
     assert sorted(p.name for p in (ROOT / "zoo_configs").glob("*.yml")), "zoo_configs/ has no YAML"
+
+
+def test_no_import_runs_back_up_to_the_analysis_or_benchmark_packages():
+    """The training, fine-tuning and OPE rooms stand on their own: importing them loads no ``sb3_latent.analysis``
+    or ``sb3_latent.benchmark`` module (those sit at the top and import them, never the other way)."""
+    import subprocess
+
+    code = (
+        "import sys, sb3_latent.zoo.training, sb3_latent.finetune, sb3_latent.finetune.run, sb3_latent.ope, "
+        "sb3_latent.ope.signals, sb3_latent.ope.callback, sb3_latent.ope.fitted_q, sb3_latent.offline, "
+        "sb3_latent.evaluation\n"
+        "print(sorted(m for m in sys.modules if m.startswith(('sb3_latent.analysis', 'sb3_latent.benchmark'))))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout

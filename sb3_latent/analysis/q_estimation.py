@@ -10,9 +10,11 @@ from typing import Any
 
 import numpy as np
 
-from sb3_latent.analysis.rollouts import discounted_returns, record_rollouts, tail_weights
+from sb3_latent.analysis.rollouts import record_rollouts
 from sb3_latent.analysis.tables import write_csv
 from sb3_latent.benchmark.report import pyplot, save_figure
+from sb3_latent.evaluation import discounted_returns, tail_weights
+from sb3_latent.ope.critics import NoCriticError, critic_values, require_critic, reward_units
 from sb3_latent.zoo.config import ConfigError
 
 Q_ERROR_JSON = "q_error.json"
@@ -21,70 +23,13 @@ Q_ERROR_PNG = "q_error.png"
 #: ways to treat an episode cut by a time limit (its G_t misses the rewards after the cut)
 TRUNCATIONS = ("drop", "ignore")
 
-
-class NoCriticError(ConfigError):
-    """The run's model has no (trained) critic to compare with Monte-Carlo returns."""
-
-
-def _require_critic(model: Any, algo: str = "") -> Any:
-    """``model``, if it has a trained critic; else :class:`NoCriticError` naming ``algo``."""
-    name = algo or type(model).__name__
-    if getattr(model, "critic", None) is None:
-        raise NoCriticError(
-            f"{name} has no critic (behaviour cloning): the Q-estimation error needs an algorithm with twin "
-            "critics (td3, plas, plas_p, dqs, diffusion_ql)."
-        )
-    if getattr(model, "train_critic", True) is False:
-        raise NoCriticError(
-            f"{name} trained no critic (q_guidance='none' with n_action_candidates=1: Diffusion-BC), so there "
-            "is no Q to compare; the Q-estimation error needs td3, plas, plas_p, dqs or diffusion_ql."
-        )
-    return model
-
-
-def critic_values(
-    model: Any, observations: np.ndarray, actions: np.ndarray, target: bool = False, batch_size: int = 4096
-) -> np.ndarray:
-    """Every critic's Q(s, a), shape (n_critics, N), for raw observations and actions in the model's units.
-
-    ``actions`` are what ``model.predict`` returns (env units; PLAS: latents in the wrapper's box);
-    they are scaled to [-1, 1] as SB3 stores them. SB3 critics (TD3, PLAS's decoding critic) take
-    the raw observations (their features extractor z-scores them); DQS's twin critic takes them
-    z-scored by the policy's ``obs_normalizer``. ``target=True`` uses the target critics.
-    """
-    import torch as th
-
-    _require_critic(model)
-    critic = model.critic_target if target else model.critic
-    policy = model.policy
-    policy.set_training_mode(False)
-    obs = np.asarray(observations, dtype=np.float32).reshape(len(observations), -1)
-    scaled = np.asarray(policy.scale_action(np.asarray(actions, dtype=np.float32)), dtype=np.float32)
-    normalizer = getattr(policy, "obs_normalizer", None)
-    out = []
-    with th.no_grad():
-        for i in range(0, len(obs), batch_size):
-            s = th.as_tensor(obs[i : i + batch_size], device=model.device)
-            a = th.as_tensor(scaled[i : i + batch_size], device=model.device)
-            if normalizer is not None:  # DQS / Diffusion-QL: TwinCritic on z-scored observations, (n, B, 1)
-                q = critic(normalizer(s), a)[..., 0]
-            else:  # SB3 ContinuousCritic: a tuple of (B, 1)
-                q = th.cat(critic(s, a), dim=1).T
-            out.append(q.float().cpu().numpy())
-    return np.concatenate(out, axis=1) if out else np.zeros((2, 0), dtype=np.float32)
-
-
-def reward_units(model: Any, hyperparams: dict[str, Any] | None = None) -> tuple[float, float]:
-    """(scale, shift) of the rewards the critic learned from: ``r * scale + shift``.
-
-    DQS and its presets keep the scale resolved from the dataset in the model (``reward_scale_``,
-    e.g. ``"auto"``: 1000 / return span); the other algorithms take ``reward_scale`` /
-    ``reward_shift`` from the run's config (the runner's data keys, 1 and 0 by default).
-    """
-    if hasattr(model, "reward_scale_"):
-        return float(model.reward_scale_), float(getattr(model, "reward_shift", 0.0))
-    hp = hyperparams or {}
-    return float(hp.get("reward_scale", 1.0)), float(hp.get("reward_shift", 0.0))
+# NoCriticError, critic_values and reward_units live in sb3_latent.ope.critics (OPE reads the critic too);
+# importable from here as before.
+__all__ = [
+    "Q_ERROR_JSON", "Q_ERROR_NPZ", "Q_ERROR_PNG", "TRUNCATIONS", "NoCriticError", "QErrorResult", "critic_values",
+    "plot_q_error", "q_error", "q_error_markdown", "q_error_rows", "q_error_stats", "q_error_summary",
+    "q_error_summary_markdown", "reward_units", "write_q_error_report",
+]  # fmt: skip
 
 
 def q_error_stats(q: np.ndarray, g: np.ndarray) -> dict[str, float]:
@@ -178,7 +123,7 @@ def q_error(
     from sb3_latent.zoo.runs import load_run
 
     loaded = load_run(run_dir, device=device)
-    model = _require_critic(loaded.model, loaded.algo)
+    model = require_critic(loaded.model, loaded.algo)
     gamma = float(model.gamma if gamma is None else gamma)
     scale, shift = reward_units(model, loaded.hyperparams)
     episodes, result = record_rollouts(

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable
+import json
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -148,7 +149,7 @@ class OfflineData:
             ref_max_score=meta.get("ref_max_score"),
             raw_observation_space=obs_space,
             env_spec=dataset.spec.env_spec,
-            eval_env_spec=getattr(dataset, "_eval_env_spec", None),
+            eval_env_spec=recorded_eval_env_spec(meta),
         )
 
     # -- checks ---------------------------------------------------------------------------------
@@ -292,6 +293,21 @@ class OfflineData:
         from sb3_latent.data.buffer import OfflineReplayBuffer
 
         return OfflineReplayBuffer.from_data(self, device=device, actions=actions, action_space=action_space)
+
+
+def recorded_eval_env_spec(metadata: Mapping[str, Any]) -> gym.envs.registration.EnvSpec | None:
+    """The evaluation env's spec a Minari dataset records (``dataset.storage.metadata``), or None.
+
+    Minari reads it in ``recover_environment(eval_env=True)`` but has no public property for it; this reads
+    the metadata's ``eval_env_spec`` as Minari does (dropping the keys of older Gymnasium specs).
+    """
+    text = metadata.get("eval_env_spec")
+    if text is None:
+        return None
+    spec = json.loads(text)
+    for key in ("apply_api_compatibility", "autoreset"):  # Gymnasium < 1.0's, which Minari drops too
+        spec.pop(key, None)
+    return gym.envs.registration.EnvSpec.from_json(json.dumps(spec))
 
 
 def check_finite(name: str, arrays: dict[str, np.ndarray], unit: str = "transition") -> None:

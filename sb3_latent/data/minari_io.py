@@ -100,7 +100,7 @@ def dataset_env(dataset_id: str, env_id: str | None = None, eval_env: bool = Tru
     """
     dataset = _open_minari(dataset_id, download=False)
     check_action_space(dataset.action_space, dataset_id)
-    has_env = dataset.env_spec is not None or (eval_env and getattr(dataset, "_eval_env_spec", None) is not None)
+    has_env = dataset.env_spec is not None or (eval_env and dataset.storage.metadata.get("eval_env_spec") is not None)
     recorded = functools.partial(dataset.recover_environment, eval_env=eval_env) if has_env else None
     return env_for_data(
         recorded, env_id, flat_observation_space(dataset.observation_space), dataset.action_space, dataset_id, **env_kwargs

@@ -9,20 +9,29 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
+from stable_baselines3.common.utils import update_learning_rate
 from torch import nn
 
 from sb3_latent.data import OfflineData
 from sb3_latent.dqs.policies import DiffusionPolicy, MlpPolicy
-from sb3_latent.dqs.utils import CosineSchedule, CriticDivergenceError, check_critic, make_lr_schedule
+from sb3_latent.dqs.utils import (
+    Q_GUIDANCES,
+    TARGET_UPDATES,
+    CosineSchedule,
+    CriticDivergenceError,
+    check_critic,
+    check_dqs_args,
+    default_q_bound,
+    late_chain,
+    make_lr_schedule,
+    record_train_means,
+)
 from sb3_latent.models.diffusion import GaussianDiffusion, NoisePredictor
 from sb3_latent.offline import OfflineAlgorithm
 
-# CosineSchedule and CriticDivergenceError lived here: models saved before the split pickle the
-# schedule as sb3_latent.dqs.dqs.CosineSchedule, so the names stay importable from this module.
-__all__ = ["DQS", "CosineSchedule", "CriticDivergenceError"]
-
-Q_GUIDANCES = ("late", "late_as_published", "full", "none")
-TARGET_UPDATES = ("polyak", "as_published")
+# These names lived here: models saved before the split pickle the schedule as sb3_latent.dqs.dqs.CosineSchedule
+# and sb3_latent.zoo.validation reads the two choices from here, so they stay importable from this module.
+__all__ = ["DQS", "Q_GUIDANCES", "TARGET_UPDATES", "CosineSchedule", "CriticDivergenceError"]
 
 
 class DQS(OfflineAlgorithm):
@@ -181,14 +190,7 @@ class DQS(OfflineAlgorithm):
             seed=seed,
             support_multi_env=True,
         )
-        if q_guidance not in Q_GUIDANCES:
-            raise ValueError(f"q_guidance must be one of {Q_GUIDANCES}, got {q_guidance!r}")
-        if target_update is None:
-            target_update = "as_published" if q_guidance == "late_as_published" else "polyak"
-        if target_update not in TARGET_UPDATES:
-            raise ValueError(f"target_update must be one of {TARGET_UPDATES}, got {target_update!r}")
-        if not (isinstance(reward_scale, (int, float)) or reward_scale == "auto"):
-            raise ValueError(f"reward_scale must be 'auto' or a number, got {reward_scale!r}")
+        target_update = check_dqs_args(q_guidance, target_update, reward_scale)
         self.critic_learning_rate = critic_learning_rate
         self.lr_decay = lr_decay
         self.eta = eta
@@ -251,15 +253,10 @@ class DQS(OfflineAlgorithm):
         self.policy = self.policy.to(self.device)
         self._convert_train_freq()
         self._create_aliases()
-        n_steps = self.policy.n_diffusion_steps
-        self.late_level = min(int(self.late_fraction * n_steps), n_steps - 1)
-        if self.q_guidance == "late_as_published" and self.late_level < 1:
-            raise ValueError("q_guidance='late_as_published' needs int(late_fraction * n_diffusion_steps) >= 1")
-        final_step = self.late_final_step
-        if final_step is None:
-            final_step = not self.diffusion.level0_is_clean
-        # From level 0 the final step is the only one, so it always stays there.
-        self.late_stop_at_level0 = not final_step and self.late_level >= 1
+        n_steps, level0_is_clean = self.policy.n_diffusion_steps, self.diffusion.level0_is_clean
+        self.late_level, self.late_stop_at_level0 = late_chain(
+            self.q_guidance, self.late_fraction, n_steps, self.late_final_step, level0_is_clean
+        )
         self.train_critic = self.q_guidance != "none" or self.policy.n_action_candidates > 1
 
     def _create_aliases(self) -> None:
@@ -279,9 +276,7 @@ class DQS(OfflineAlgorithm):
         if self.reward_scale == "auto":
             self.reward_scale_ = dataset.return_span_scale(1000.0)
         if self.q_divergence_bound is None:
-            scaled = dataset.rewards.astype(np.float64) * self.reward_scale_ + self.reward_shift
-            r_max = float(np.abs(scaled).max()) if len(scaled) else 1.0
-            self.q_bound_ = 10.0 * max(r_max, 1e-3) / (1.0 - self.gamma)
+            self.q_bound_ = default_q_bound(dataset.rewards, self.reward_scale_, self.reward_shift, self.gamma)
         self.data_stats_set_ = True
 
     # -- one gradient step, in the paper's order --------------------------------------------------
@@ -305,12 +300,8 @@ class DQS(OfflineAlgorithm):
     def _set_learning_rates(self, step_in_call: int) -> None:
         # SB3 updates learning rates once per train() call; the cosine decay is per gradient step.
         progress = self._progress_remaining(step_in_call)
-        for optimizer, lr in (
-            (self.actor.optimizer, self.lr_schedule(progress)),
-            (self.critic.optimizer, self.critic_lr_schedule(progress)),
-        ):
-            for group in optimizer.param_groups:
-                group["lr"] = lr
+        update_learning_rate(self.actor.optimizer, self.lr_schedule(progress))
+        update_learning_rate(self.critic.optimizer, self.critic_lr_schedule(progress))
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """``gradient_steps`` updates 1-6 of the class docstring, each on ``batch_size`` sampled transitions."""
@@ -394,17 +385,8 @@ class DQS(OfflineAlgorithm):
 
         means = (sums / max(gradient_steps, 1)).tolist()
         max_q = float(max_abs_q)
-        names = ["bc_loss", "q_loss", "actor_q_loss", "mean_q", "actor_grad_norm", "critic_grad_norm"]
-        for name, value in zip(names, means, strict=False):
-            if name in ("q_loss", "mean_q", "critic_grad_norm") and not self.train_critic:
-                continue
-            if name == "actor_q_loss" and self.q_guidance == "none":
-                continue
-            self.logger.record(f"train/{name}", value)
-        if self.train_critic:
-            self.logger.record("train/max_abs_q", max_q)
-        self.logger.record("train/learning_rate", self.actor.optimizer.param_groups[0]["lr"])
-        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        lr = self.actor.optimizer.param_groups[0]["lr"]
+        record_train_means(self.logger, means, max_q, self.train_critic, self.q_guidance, lr, self._n_updates)
         if self.train_critic:
             check_critic(means[1], max_q, self.q_bound_, self._n_updates)
 

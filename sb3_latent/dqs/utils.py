@@ -1,11 +1,69 @@
-"""What DQS's training uses besides the update itself: learning-rate schedules and the divergence check."""
+"""What DQS's training uses besides the update itself: argument checks, learning-rate schedules, the divergence
+check and the logged means."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import Any
 
+import numpy as np
 from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.common.utils import FloatSchedule
+
+#: DQS's ``q_guidance`` values (see :class:`~sb3_latent.dqs.DQS`)
+Q_GUIDANCES = ("late", "late_as_published", "full", "none")
+#: DQS's ``target_update`` values
+TARGET_UPDATES = ("polyak", "as_published")
+
+
+def check_dqs_args(q_guidance: str, target_update: str | None, reward_scale: float | str) -> str:
+    """``target_update`` resolved (None: ``"as_published"`` with ``q_guidance="late_as_published"``, else
+    ``"polyak"``); a :class:`ValueError` for a ``q_guidance``, ``target_update`` or ``reward_scale`` DQS has not."""
+    if q_guidance not in Q_GUIDANCES:
+        raise ValueError(f"q_guidance must be one of {Q_GUIDANCES}, got {q_guidance!r}")
+    if target_update is None:
+        target_update = "as_published" if q_guidance == "late_as_published" else "polyak"
+    if target_update not in TARGET_UPDATES:
+        raise ValueError(f"target_update must be one of {TARGET_UPDATES}, got {target_update!r}")
+    if not (isinstance(reward_scale, (int, float)) or reward_scale == "auto"):
+        raise ValueError(f"reward_scale must be 'auto' or a number, got {reward_scale!r}")
+    return target_update
+
+
+def late_chain(
+    q_guidance: str, late_fraction: float, n_steps: int, late_final_step: bool | None, level0_is_clean: bool
+) -> tuple[int, bool]:
+    """The late variants' noise level n = int(late_fraction * T) (at most T - 1), and whether ``"late"``'s chain
+    stops at level 0 (``late_final_step`` False, or None where level 0 is already clean, and n >= 1).
+
+    :raises ValueError: ``q_guidance="late_as_published"`` with n < 1.
+    """
+    late_level = min(int(late_fraction * n_steps), n_steps - 1)
+    if q_guidance == "late_as_published" and late_level < 1:
+        raise ValueError("q_guidance='late_as_published' needs int(late_fraction * n_diffusion_steps) >= 1")
+    final_step = not level0_is_clean if late_final_step is None else late_final_step
+    # From level 0 the final step is the only one, so it always stays there.
+    return late_level, not final_step and late_level >= 1
+
+
+def record_train_means(
+    logger: Any, means: Sequence[float], max_abs_q: float, train_critic: bool, q_guidance: str, learning_rate: float, n_updates: int
+) -> None:
+    """Record one ``train()`` call's means (``bc_loss``, ``q_loss``, ``actor_q_loss``, ``mean_q``, ``actor_grad_norm``,
+    ``critic_grad_norm``, in that order), max |Q|, the learning rate and the update count as ``train/*``, leaving out
+    what the call did not train."""
+    names = ["bc_loss", "q_loss", "actor_q_loss", "mean_q", "actor_grad_norm", "critic_grad_norm"]
+    for name, value in zip(names, means, strict=False):
+        if name in ("q_loss", "mean_q", "critic_grad_norm") and not train_critic:
+            continue
+        if name == "actor_q_loss" and q_guidance == "none":
+            continue
+        logger.record(f"train/{name}", value)
+    if train_critic:
+        logger.record("train/max_abs_q", max_abs_q)
+    logger.record("train/learning_rate", learning_rate)
+    logger.record("train/n_updates", n_updates, exclude="tensorboard")
 
 
 class CriticDivergenceError(RuntimeError):
@@ -32,6 +90,14 @@ def check_critic(mean_critic_loss: float, max_abs_q: float, q_bound: float, n_up
         "the last checkpoint is the last good model. Lower eta or the learning rate, enable "
         "grad_norm clipping, or check the reward scale."
     )
+
+
+def default_q_bound(rewards: np.ndarray, reward_scale: float, reward_shift: float, gamma: float) -> float:
+    """DQS's default ``q_divergence_bound``: 10 * max|r| / (1 - gamma) of the scaled rewards (no Q can exceed
+    max|r| / (1 - gamma)); max|r| is 1 for no rewards and at least 1e-3."""
+    scaled = rewards.astype(np.float64) * reward_scale + reward_shift
+    r_max = float(np.abs(scaled).max()) if len(scaled) else 1.0
+    return 10.0 * max(r_max, 1e-3) / (1.0 - gamma)
 
 
 class CosineSchedule:

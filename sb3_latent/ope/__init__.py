@@ -10,6 +10,7 @@
   observation batches returning env actions.
 - :class:`OffPolicyEvaluator`: FQE plus the cheap signals (the model critic's TD error and initial
   Q on the validation split, the distance of its actions to the dataset's), warm-started FQE.
+- :func:`critic_values` / :func:`reward_units`: a model's own critic, Q(s, a) in the units it learned.
 - :class:`OffPolicyEvalCallback`: the same during training (``ope/*`` in the SB3 logger,
   ``ope.npz`` / ``ope.json``, the OPE-best model). ``sb3-latent analyze ope`` judges finished runs.
 
@@ -31,6 +32,7 @@ _MODULES = {
         "initial_observations",
     ],
     "callback": ["LOGGED", "OPE_BEST_MODEL", "OPE_JSON", "OPE_NPZ", "OffPolicyEvalCallback"],
+    "critics": ["NoCriticError", "critic_values", "require_critic", "reward_units"],
 }  # fmt: skip
 
 _LAZY = {name: module for module, names in _MODULES.items() for name in names}

@@ -48,9 +48,9 @@ from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
-from sb3_latent.analysis.rollouts import discounted_returns
 from sb3_latent.data import OfflineData
 from sb3_latent.data.spaces import scale_action
+from sb3_latent.evaluation import discounted_returns
 from sb3_latent.models.normalization import ObsNormalizer
 from sb3_latent.ope.policies import PolicyFn
 

@@ -13,7 +13,7 @@
   [-1, 1], over the held-out transitions.
 
 A model without a critic (BC, Diffusion-BC) has NaN critic signals. Critic values come from
-:func:`sb3_latent.analysis.q_estimation.critic_values`, which knows every algorithm's critic (PLAS's
+:func:`sb3_latent.ope.critics.critic_values`, which knows every algorithm's critic (PLAS's
 takes latents and decodes them inside).
 """
 
@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from sb3_latent.analysis.q_estimation import NoCriticError, _require_critic, critic_values, reward_units
 from sb3_latent.data import OfflineData
+from sb3_latent.ope.critics import NoCriticError, critic_values, require_critic, reward_units
 from sb3_latent.ope.fitted_q import FQE
 from sb3_latent.ope.policies import ModelPolicy, PolicyFn, policy_fn_of
 
@@ -66,7 +66,7 @@ def action_distance(policy_fn: PolicyFn, data: OfflineData) -> float:
 def critic_signals(model: Any, policy: ModelPolicy, data: OfflineData) -> dict[str, float]:
     """``td_error``, ``q_initial`` and ``q_initial_env`` of the model's own critic on ``data`` (NaN without a critic)."""
     try:
-        _require_critic(model)
+        require_critic(model)
     except NoCriticError:
         return dict.fromkeys(("td_error", "q_initial", "q_initial_env"), float("nan"))
     gamma = float(model.gamma)
