@@ -64,6 +64,7 @@ def test_train_flags_are_the_issue_contract():
         "--eval-freq",
         "--eval-episodes",
         "--device",
+        "--num-threads",
         "--hyperparams",
         "-tb",
         "--tensorboard-log",
@@ -260,7 +261,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues(pendulum_id, tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert "checkpoint saved to" in err and "--resume" in err
+    assert "checkpoint saved to" in err and "--resume --exp-id 1" in err  # this run, not the latest one
     from sb3_latent.offline import latest_checkpoint
 
     step = int(latest_checkpoint(checkpoints).stem.split("_")[2])
@@ -421,3 +422,107 @@ def test_tensorboard_flag(pendulum_id, tmp_path, capsys):
         return
     assert main(args) == 0
     assert list((tmp_path / "tb" / "bc" / "test-pendulum-random-v0_1").glob("events.out.tfevents.*"))
+
+
+def _peers_parser() -> argparse.ArgumentParser:
+    from sb3_latent.peers.cli import build_parser as peers_parser
+
+    return peers_parser()
+
+
+NUM_THREADS_COMMANDS = {
+    "train": ["train", "--algo", "bc", "--dataset", "x/y-v0"],
+    "finetune": ["finetune", "--run", "logs/bc/x-y-v0_1"],
+    "benchmark": ["benchmark", "--algos", "bc", "--datasets", "x/y-v0", "--n-timesteps", "10"],
+}
+
+
+@pytest.mark.parametrize("command", sorted(NUM_THREADS_COMMANDS))
+def test_num_threads_is_a_flag_of_train_finetune_and_benchmark(command):
+    from sb3_latent.benchmark.cli import finetune_plan, grid_call
+    from sb3_latent.cli_utils import DEFAULT_NUM_THREADS
+
+    argv = NUM_THREADS_COMMANDS[command]
+    assert build_parser().parse_args([*argv, "--num-threads", "3"]).num_threads == 3
+    assert build_parser().parse_args([*argv, "--num-threads", "-1"]).num_threads == -1  # torch's default
+    default = build_parser().parse_args(argv).num_threads
+    if command != "benchmark":
+        assert default == DEFAULT_NUM_THREADS
+        return
+    # each cell's train (and finetune) gets --num-threads: the grid's, else --cpus-per-run
+    assert default is None
+    extra, _ = grid_call(build_parser().parse_args([*argv, "--cpus-per-run", "2"]))
+    assert extra[extra.index("--num-threads") + 1] == "2"
+    args = build_parser().parse_args([*argv, "--num-threads", "4", "--finetune", "100"])
+    extra, _ = grid_call(args)
+    assert extra[extra.index("--num-threads") + 1] == "4"
+    plan = finetune_plan(args, [])
+    assert plan.args[plan.args.index("--num-threads") + 1] == "4"
+    # a peer cell runs `python -m sb3_latent.peers` with the same extra flags
+    peer = _peers_parser().parse_args(["--algo", "d3rlpy:iql", "--dataset", "x/y-v0", "--n-timesteps", "1", *extra])
+    assert peer.num_threads == 4
+
+
+@pytest.mark.parametrize("command", sorted(NUM_THREADS_COMMANDS))
+@pytest.mark.parametrize("value", ["-5", "two", "1.5"])
+def test_a_bad_num_threads_is_one_error_line_exit_2(command, value, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([*NUM_THREADS_COMMANDS[command], "--num-threads", value])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument --num-threads: expected an integer >= 1, or -1 or 0 for torch's default, got '{value}'" in err
+
+
+def test_num_threads_sets_torch_threads_before_training_and_the_summary_records_them(pendulum_id, tmp_path):
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        argv = ["train", "--algo", "bc", "--dataset", pendulum_id, "-f", str(tmp_path / "logs"), "--n-timesteps", "5",
+                "--eval-freq", "0", "--eval-episodes", "1", "--device", "cpu", "--no-progress", *TINY]  # fmt: skip
+        assert main([*argv, "--num-threads", "2"]) == 0
+        summary = json.loads((tmp_path / "logs" / "bc" / "test-pendulum-random-v0_1" / "summary.json").read_text())
+        assert summary["torch_threads"] == 2 == torch.get_num_threads()
+        torch.set_num_threads(3)
+        assert main([*argv, "--num-threads", "0"]) == 0  # torch's default: left as it is
+        summary = json.loads((tmp_path / "logs" / "bc" / "test-pendulum-random-v0_2" / "summary.json").read_text())
+        assert summary["torch_threads"] == 3
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_the_ctrl_c_hint_names_the_run_made_even_beside_other_seeds(tmp_path):
+    """In a seed grid `--resume` alone takes the latest run: the hint's --exp-id is the interrupted one's."""
+    from sb3_latent.cli_utils import RunWatch
+
+    base = tmp_path / "bc"
+
+    def make(n: int, seed: int) -> None:
+        (base / f"x-y-v0_{n}").mkdir(parents=True)
+        (base / f"x-y-v0_{n}" / "args.yml").write_text(f"seed: {seed}\n")
+
+    make(1, 0)
+    watch, other = RunWatch(tmp_path, "bc", "x/y-v0", seed=1), RunWatch(tmp_path, "bc", "x/y-v0", seed=2)
+    assert watch.exp_id() is None and watch.exp_id_flag() == ""  # stopped before its folder was made
+    make(2, 1)
+    make(3, 2)  # another seed's run, started at the same time
+    assert watch.exp_id_flag() == " --exp-id 2" and other.exp_id() == 3
+    assert RunWatch(tmp_path, "bc", "x/y-v0", resume=True).exp_id() == 3  # --resume: the latest
+    assert RunWatch(tmp_path, "bc", "x/y-v0", resume=True, exp_id=1).exp_id() == 1
+
+
+def test_the_finetune_ctrl_c_hint_names_the_fine_tune_it_was(tmp_path, monkeypatch, capsys):
+    import sb3_latent.finetune.run as finetune_module
+
+    source = tmp_path / "bc" / "x-y-v0_1"
+    source.mkdir(parents=True)
+    (source / "args.yml").write_text("algo: bc\ndataset: x/y-v0\nseed: 0\n")
+    (tmp_path / "finetune-bc" / "x-y-v0_1").mkdir(parents=True)  # an earlier fine-tune of the run
+
+    def interrupted(args):
+        (tmp_path / "finetune-bc" / "x-y-v0_2").mkdir()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(finetune_module, "finetune_run", interrupted)
+    assert main(["finetune", "--run", str(source), "--n-timesteps", "10", "--device", "cpu"]) == 130
+    assert f"sb3-latent finetune --run {source} --resume --exp-id 2" in capsys.readouterr().err

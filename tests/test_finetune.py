@@ -25,6 +25,7 @@ from sb3_latent.cli import build_parser, main
 from sb3_latent.finetune import FinetuneError, MixedReplayBuffer, TransitionJournal, load_online_data
 from sb3_latent.finetune.buffers import mixed_replay_buffer
 from sb3_latent.finetune.run import finetune_run
+from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.models.normalization import ObsNormalizer
 from sb3_latent.zoo import training
 from sb3_latent.zoo.runs import load_run
@@ -164,7 +165,9 @@ def test_bad_settings_are_refused_before_any_step(pendulum_id):
     model = _td3(data)
     for bad, match in ((dict(offline_fraction=2.0), "offline_fraction"), (dict(train_freq=0), "train_freq"),
                        (dict(no_such_key=1), "unknown fine-tuning setting"), (dict(noise_std=-1), "noise_std"),
-                       (dict(n_action_candidates=4), "diffusion policies")):  # fmt: skip
+                       (dict(n_action_candidates=4), "diffusion policies"), (dict(cvae_update_freq=-1), "cvae_update_freq"),
+                       (dict(cvae_update_freq=10), "setting of PLAS"), (dict(cvae_gradient_steps=0), "cvae_gradient_steps"),
+                       (dict(cvae_learning_rate=0.0), "cvae_learning_rate")):  # fmt: skip
         with pytest.raises(FinetuneError, match=match):
             sb3_latent.finetune(model, data.make_env(), data, 10, **bad)
     assert model.num_timesteps == 10  # untouched: the offline step count
@@ -290,12 +293,192 @@ def test_plas_explores_inside_its_latent_box_with_the_cvae_frozen(source, tmp_pa
     assert (out / "agent").is_dir()  # the deployable PLAS agent, as train writes it
 
 
+# ----------------------------------------------------------------------------------------------
+# PLAS's CVAE updated online (cvae_update_freq)
+# ----------------------------------------------------------------------------------------------
+#: a CVAE trained for 20 steps only: the online updates then move its latent code well past its reconstruction error
+CVAE_KWARGS = {"n_steps": 20, "hidden_sizes": (32, 32), "learning_rate": 1e-3, "seed": 0}
+CVAE_UPDATES = {"cvae_update_freq": 20, "cvae_gradient_steps": 500, "cvae_learning_rate": 3e-3}
+
+
+def _plas(data: sd.OfflineData, folder: Path, variant: str = "stock"):
+    from sb3_latent.plas import make_plas
+
+    setup = make_plas(data, variant=variant, cvae_kwargs=CVAE_KWARGS, cache_dir=folder / "cache", cvae_dir=folder / "cvae",
+                      device="cpu", seed=0, batch_size=32, policy_kwargs={"net_arch": [16]})  # fmt: skip
+    sb3_latent.train_offline(setup.model, setup.buffer, 10, progress_bar=False)
+    return setup
+
+
+def _state(cvae: ConditionalVAE) -> dict[str, th.Tensor]:
+    return {k: v.detach().cpu().clone() for k, v in cvae.state_dict().items()}
+
+
+def _same(a: dict[str, th.Tensor], b: dict[str, th.Tensor]) -> bool:
+    return a.keys() == b.keys() and all(th.equal(a[k], b[k]) for k in a)
+
+
+def _decoding_error(model, latents: np.ndarray) -> float:
+    """Mean |D(s, latent) - env action taken| over the buffer's held rows, with the policy's decoder."""
+    buffer = model.replay_buffer
+    n = buffer.n_offline + buffer.n_online
+    with th.inference_mode():
+        decoded = model.policy.decode(th.as_tensor(buffer.observations[:n, 0]), th.as_tensor(latents, dtype=th.float32))
+    return float(np.abs(decoded.numpy() - buffer.env_actions[:n, 0]).mean())
+
+
+def test_the_cvae_is_frozen_by_default_and_updated_on_the_growing_buffer_with_cvae_update_freq(pendulum_id, tmp_path):
+    from sb3_latent.data.spaces import scale_action
+    from sb3_latent.plas import LatentActionWrapper
+
+    data = sd.load(pendulum_id)
+    setup = _plas(data, tmp_path)
+    original = _state(setup.env.cvae)
+    offline_latents = setup.buffer.actions[:, 0].copy()  # the dataset encoded with the CVAE before any update
+    eval_env = LatentActionWrapper(data.make_env(), setup.env.cvae_path)
+    model = sb3_latent.finetune(setup.model, setup.env, data, 20, seed=0)  # default: frozen, bit for bit
+    assert _same(_state(setup.env.cvae), original) and _same(_state(model.policy.latent_decoder.cvae), original)
+
+    save_dir = tmp_path / "ft"
+    model = sb3_latent.finetune(model, setup.env, data, 40, eval_env=eval_env, eval_freq=0, n_eval_episodes=1, seed=0,
+                                save_dir=save_dir, **CVAE_UPDATES)  # fmt: skip
+    assert model.finetune_stats["cvae_updates"] == 2  # after env steps 20 and 40
+    updated = _state(model.policy.latent_decoder.cvae)
+    assert not _same(updated, original)
+    for copy in (setup.env.cvae, eval_env.cvae, ConditionalVAE.load(save_dir / "cvae.safetensors")):  # one CVAE everywhere
+        assert _same(_state(copy), updated)
+    assert _same(_state(ConditionalVAE.load(setup.env.cvae_path)), original)  # the source's file is left alone
+    rows = TransitionJournal(save_dir / "online").read()
+    buffer = model.replay_buffer
+    np.testing.assert_allclose(buffer.env_actions[buffer.n_offline :, 0],  # the env actions taken, never decoded again
+                               scale_action(setup.env.env.action_space, rows["env_actions"]), atol=1e-6)  # fmt: skip
+    # the re-encoded latents decode to the env actions taken (the CVAE's reconstruction error); the stored ones,
+    # the old encoding of the dataset and the latents the actor chose, no longer do
+    reencoded = _decoding_error(model, buffer.actions[: len(buffer.env_actions), 0])
+    stale = _decoding_error(model, np.concatenate([offline_latents, rows["actions"]]))
+    assert reencoded < 0.25 < stale, (reencoded, stale)
+
+
+def test_a_resumed_run_decodes_with_the_cvae_of_its_checkpoint(pendulum_id, tmp_path):
+    from sb3_latent.data.spaces import scale_action
+    from sb3_latent.plas import LatentActionWrapper
+    from sb3_latent.plas.agent import load_latent_model
+
+    data = sd.load(pendulum_id)
+    setup = _plas(data, tmp_path)
+    original, source_file, save_dir = _state(setup.env.cvae), setup.env.cvae_path, tmp_path / "ft"
+    kwargs = dict(seed=0, checkpoint_freq=20, save_dir=save_dir, **{**CVAE_UPDATES, "cvae_update_freq": 15})
+    with pytest.raises(RuntimeError, match="crash"):
+        sb3_latent.finetune(setup.model, setup.env, data, 40, callback=_CrashAt(30), **kwargs)
+    env = LatentActionWrapper(data.make_env(), source_file)  # the CVAE of before the fine-tune
+    model = load_latent_model(TD3, save_dir / "checkpoints" / "rl_model_20_steps.zip", source_file, env=env, device="cpu")
+    at_checkpoint = _state(model.policy.latent_decoder.cvae)
+    assert not _same(at_checkpoint, original)  # the update after step 15 is in the checkpoint's policy
+    assert _same(_state(ConditionalVAE.load(save_dir / "cvae.safetensors")), at_checkpoint)  # and in the run's file
+
+    class AtStart(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.cvae, buffer = _state(env.cvae), self.model.replay_buffer
+            self.env_actions = buffer.env_actions[buffer.n_offline : buffer.n_offline + buffer.n_online, 0].copy()
+
+        def _on_step(self) -> bool:
+            return True
+
+    probe = AtStart()
+    model = sb3_latent.finetune(model, env, data, 40, resume=True, callback=probe, **kwargs)
+    assert _same(probe.cvae, at_checkpoint)  # the env decodes with the checkpoint's CVAE, not its file's
+    taken = TransitionJournal(save_dir / "online").read()["env_actions"][:20]
+    np.testing.assert_allclose(probe.env_actions, scale_action(env.env.action_space, taken), atol=1e-6)
+    assert model.num_timesteps == 40 and model.finetune_stats["cvae_updates"] == 1  # after step 30
+    final = _state(model.policy.latent_decoder.cvae)
+    assert not _same(final, at_checkpoint) and _same(_state(env.cvae), final)
+    assert _same(_state(ConditionalVAE.load(save_dir / "cvae.safetensors")), final)
+
+
+def test_cvae_updates_are_a_command_setting_and_land_in_the_run_folder(source, tmp_path):
+    run = source("plas")
+    summary = _finetune(run, tmp_path, n=40, hyperparams={"cvae_update_freq": 20, "cvae_gradient_steps": 5})
+    out = Path(summary["run_dir"])
+    assert summary["settings"]["cvae_update_freq"] == 20 and summary["settings"]["cvae_gradient_steps"] == 5
+    cvae = _state(ConditionalVAE.load(out / "cvae.safetensors"))
+    assert not _same(cvae, _state(ConditionalVAE.load(run / "cvae.safetensors")))
+    loaded = load_run(out, device="cpu")  # final model, env and deployable agent agree on the updated CVAE
+    assert _same(_state(loaded.model.policy.latent_decoder.cvae), cvae) and _same(_state(loaded.env.cvae), cvae)
+    assert _same(_state(ConditionalVAE.load(out / "agent" / "cvae.safetensors")), cvae)
+
+
+def test_cvae_updates_need_a_critic_on_decoded_actions(pendulum_id, tmp_path):
+    data = sd.load(pendulum_id)
+    setup = _plas(data, tmp_path, variant="latent_critic")
+    with pytest.raises(FinetuneError, match="latent critic") as error:
+        sb3_latent.finetune(setup.model, setup.env, data, 10, cvae_update_freq=5)
+    assert len(str(error.value).splitlines()) == 1
+
+
+def test_dqs_acts_online_with_the_candidates_temperature_and_noise_it_is_given(source, pendulum_id):
+    """The settings reach the policy that acts in collect_rollouts: the candidates it draws, the
+    temperature it picks with, and Gaussian noise on the action it picked (none by default)."""
+    data = sd.load(pendulum_id)
+    gaps = {}
+    for noise_std in (0.0, 0.3):
+        model = load_run(source("dqs"), device="cpu").model
+        policy, seen = model.policy, []
+        draw, predict = policy._draw_candidates, policy._predict
+
+        def spy_draw(obs, n_candidates, deterministic, draw=draw, policy=policy, seen=seen):
+            seen.append((n_candidates, policy.selection_temperature))
+            return draw(obs, n_candidates, deterministic)
+
+        def spy_predict(obs, deterministic=False, predict=predict, seen=seen):
+            action = predict(obs, deterministic)
+            seen.append(action.cpu().numpy())  # the policy's pick, scaled to [-1, 1]
+            return action
+
+        class Gap(BaseCallback):  # the action stored (noise included) against the policy's pick of this step
+            def _on_step(self, seen=seen, key=noise_std) -> bool:
+                gaps.setdefault(key, []).append(float(np.abs(self.locals["buffer_actions"] - seen[-1]).max()))
+                return True
+
+        policy._draw_candidates, policy._predict = spy_draw, spy_predict
+        settings = {"n_action_candidates": 3, "selection_temperature": 0.25} if noise_std else {}
+        sb3_latent.finetune(model, data.make_env(), data, 20, seed=0, noise_std=noise_std, callback=Gap(), **settings)
+        draws = [x for x in seen if isinstance(x, tuple)]
+        assert len(draws) == 20  # one draw per env step
+        if noise_std:
+            assert set(draws) == {(3, 0.25)} and model.policy.n_action_candidates == 3
+            assert model.action_noise is not None and np.allclose(model.action_noise._sigma, 0.3)
+        else:
+            assert {n for n, _ in draws} == {2} and model.action_noise is None  # the run's own (DIFFUSION), no noise
+    assert max(gaps[0.0]) < 1e-5  # the action taken is the policy's pick
+    assert np.mean(gaps[0.3]) > 0.1  # the pick plus N(0, 0.3) noise
+
+
+def test_resume_takes_the_fine_tune_named_by_exp_id(source, tmp_path, capsys):
+    run = source("td3")
+    argv = ["finetune", "--run", str(run), "-f", str(tmp_path), "--n-timesteps", "20", "--eval-freq", "10",
+            "--eval-episodes", "1", "--no-progress", "--device", "cpu"]  # fmt: skip
+    assert main(argv) == 0 and main(argv) == 0
+    slug = run.name.rsplit("_", 1)[0]
+    first, second = (tmp_path / "finetune-td3" / f"{slug}_{n}" for n in (1, 2))
+    for path in (first / "summary.json", first / "final_model.zip", first / "checkpoints" / "rl_model_20_steps.zip"):
+        path.unlink()  # run 1 as if killed after its checkpoint at step 10
+    latest = (second / "summary.json").read_text()
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 0  # the latest run, finished: nothing to do
+    assert "nothing to resume" in capsys.readouterr().out and not (first / "summary.json").exists()
+    assert main([*argv, "--resume", "--exp-id", "1"]) == 0
+    assert json.loads((first / "summary.json").read_text())["resumed_from"] == 10
+    assert (second / "summary.json").read_text() == latest
+
+
 def test_the_command_line_refuses_bad_input_in_one_line(source, tmp_path, capsys):
     run = str(source("td3"))
     for argv, match in (
         (["--run", run], "--n-timesteps is required"),
         (["--run", run, "--n-timesteps", "5", "--hyperparams", "bogus:1"], "unknown fine-tuning setting"),
         (["--run", run, "--n-timesteps", "5", "--hyperparams", "offline_fraction:2"], "offline_fraction"),
+        (["--run", run, "--n-timesteps", "5", "--hyperparams", "cvae_batch_size:0"], "cvae_batch_size must be"),
+        (["--run", run, "--n-timesteps", "5", "--hyperparams", "cvae_update_freq:5"], "setting of PLAS"),
         (["--run", str(tmp_path), "--n-timesteps", "5"], "is not a run folder"),
         (["--run", run, "--resume", "-f", str(tmp_path)], "No fine-tune"),
     ):
@@ -339,7 +522,8 @@ def test_finetune_takes_trains_flags_and_shows_every_default(capsys):
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
     flags = {s for a in sub["finetune"]._actions for s in a.option_strings}
     shared = {"-f", "--log-folder", "--n-timesteps", "--seed", "--eval-freq", "--eval-episodes", "--hyperparams",
-              "--device", "-tb", "--tensorboard-log", "--no-progress", "--resume", "--exp-id", "--keep-checkpoints"}  # fmt: skip
+              "--device", "--num-threads", "-tb", "--tensorboard-log", "--no-progress", "--resume", "--exp-id",
+              "--keep-checkpoints"}  # fmt: skip
     assert shared <= {s for a in sub["train"]._actions for s in a.option_strings}
     assert flags == shared | {"-h", "--help", "--run"}
     with pytest.raises(SystemExit):

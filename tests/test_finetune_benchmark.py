@@ -140,7 +140,7 @@ def test_the_finetune_flags_become_the_finetune_commands_arguments():
                                "offline_fraction:0.5"), [AlgoSpec.parse("plas")])  # fmt: skip
     assert plan.n_timesteps == 10_000
     assert plan.args == ("--eval-freq", "1000", "--device", "auto", "--eval-episodes", "3", "--hyperparams",
-                         "offline_fraction:0.5")  # fmt: skip
+                         "offline_fraction:0.5", "--num-threads", "1")  # fmt: skip
     assert finetune_plan(_args(), [AlgoSpec.parse("plas")]) is None
 
 

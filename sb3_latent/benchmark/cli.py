@@ -9,8 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_latent import benchmark
-from sb3_latent.cli_utils import HelpFormatter, print_error
-from sb3_latent.zoo.cli import _int_at_least
+from sb3_latent.cli_utils import HelpFormatter, add_num_threads_argument, int_at_least, print_error
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -30,12 +29,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--datasets", nargs="+", required=True, help="Minari dataset ids")
     add_grid_flags(p, "logs/benchmark", "benchmarks/results/grid")
     p.add_argument(
-        "--finetune", type=_int_at_least(1), default=None, metavar="N",
+        "--finetune", type=int_at_least(1), default=None, metavar="N",
         help="fine-tune grid: after its offline training every cell fine-tunes online for N env steps "
         "(sb3-latent finetune); unset: offline training only",
     )  # fmt: skip
     p.add_argument(
-        "--finetune-eval-freq", type=_int_at_least(1), default=None, metavar="N",
+        "--finetune-eval-freq", type=int_at_least(1), default=None, metavar="N",
         help="with --finetune: evaluate every N env steps; unset: a tenth of the budget, so the first quarter "
         "(where the dip is measured) has two evaluations",
     )  # fmt: skip
@@ -67,13 +66,18 @@ def add_grid_flags(p: argparse.ArgumentParser, log_default: str, out_default: st
     p.add_argument("--hyperparams", nargs="*", default=[], metavar="KEY:VALUE", help="passed to every run")
     p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS, else a local Ray)")
     p.add_argument("--num-cpus", type=int, default=None, help="CPUs of the local Ray (default: all)")
-    p.add_argument("--cpus-per-run", type=int, default=1, help="CPUs (and torch threads) per run")
+    p.add_argument("--cpus-per-run", type=int, default=1, help="CPUs per run (and its OMP_NUM_THREADS)")
+    add_num_threads_argument(
+        p, default=None,
+        help_="torch threads of each run (its train and finetune --num-threads; unset: --cpus-per-run); -1 or 0: "
+        "torch's default, which follows the run's OMP_NUM_THREADS (--cpus-per-run)",
+    )  # fmt: skip
     p.add_argument("--gpus-per-run", type=float, default=0.0, help="GPUs per run")
 
 
 def grid_call(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
     """From :func:`add_grid_flags`' values: the extra ``train`` arguments and ``run_grid``'s Ray keywords."""
-    extra = ["--device", args.device]
+    extra = ["--device", args.device, "--num-threads", str(num_threads(args))]
     if args.eval_freq is not None:
         extra += ["--eval-freq", str(args.eval_freq)]
     if args.eval_episodes is not None:
@@ -87,6 +91,11 @@ def grid_call(args: argparse.Namespace) -> tuple[list[str], dict[str, Any]]:
         "gpus_per_run": args.gpus_per_run,
     }
     return extra, ray_kwargs
+
+
+def num_threads(args: argparse.Namespace) -> int:
+    """Each run's ``--num-threads``: the grid's ``--num-threads``, else ``--cpus-per-run``."""
+    return args.cpus_per_run if args.num_threads is None else args.num_threads
 
 
 def finetune_plan(args: argparse.Namespace, specs: Sequence[Any]) -> Any:
@@ -121,6 +130,7 @@ def finetune_plan(args: argparse.Namespace, specs: Sequence[Any]) -> Any:
         extra += ["--eval-episodes", str(args.eval_episodes)]
     if args.finetune_hyperparams:
         extra += ["--hyperparams", *args.finetune_hyperparams]
+    extra += ["--num-threads", str(num_threads(args))]
     return FinetunePlan(args.finetune, tuple(extra))
 
 

@@ -5,7 +5,8 @@
 
 The model keeps learning with SB3's own ``learn()`` (``collect_rollouts``, ``train_freq``,
 ``gradient_steps``, action noise); PLAS acts in its latent space (``LatentActionWrapper``), the
-CVAE frozen; BC goes online as a TD3 with BC's actor. The package itself is callable:
+CVAE frozen unless ``cvae_update_freq > 0`` (:mod:`sb3_latent.finetune.cvae`); BC goes online as
+a TD3 with BC's actor. The package itself is callable:
 ``sb3_latent.finetune(...)`` is :func:`~sb3_latent.finetune.loop.finetune`. Public names load on
 first use, so ``sb3-latent --help`` imports no torch.
 """

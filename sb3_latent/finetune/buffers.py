@@ -109,12 +109,14 @@ class MixedReplayBuffer(ReplayBuffer):
         if self.pos == 0:  # SB3 wrapped to the start, which is the dataset's
             self.pos = self.n_offline
 
-    def extend(self, transitions: Mapping[str, np.ndarray]) -> None:
+    def extend(self, transitions: Mapping[str, np.ndarray], env_actions: np.ndarray | None = None) -> None:
         """Append online transitions at once (a resumed run's own, from its journal), rewards raw.
 
         ``transitions`` holds ``observations``, ``actions`` (buffer units), ``rewards``,
         ``next_observations``, ``terminations`` and ``truncations``, one row each. Only into an
-        empty online part, with room for all of them.
+        empty online part, with room for all of them. ``env_actions`` (scaled to [-1, 1]): the env
+        actions taken, kept as they are; None: ``env_action_fn`` of the actions (a buffer keeping
+        env actions), right while the decoder is the one they were taken with.
         """
         n = len(transitions["rewards"])
         if self.n_online or n > self.online_capacity:
@@ -130,8 +132,11 @@ class MixedReplayBuffer(ReplayBuffer):
         self.dones[rows, 0] = terminations | truncations
         self.timeouts[rows, 0] = truncations & ~terminations
         if self.env_actions is not None and n:
-            assert self.env_action_fn is not None
-            self.env_actions[rows, 0] = self.env_action_fn(self.observations[rows, 0], actions)
+            if env_actions is not None:
+                self.env_actions[rows, 0] = np.asarray(env_actions, dtype=np.float32).reshape(n, -1)
+            else:
+                assert self.env_action_fn is not None
+                self.env_actions[rows, 0] = self.env_action_fn(self.observations[rows, 0], actions)
         self.pos = self.n_offline + n
         if self.pos == self.buffer_size:
             self.pos, self.full = self.n_offline, True

@@ -5,14 +5,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
 
-from sb3_latent.cli_utils import print_error
-from sb3_latent.zoo.cli import ZooHelpFormatter, _int_at_least, _known_errors, add_run_flags
+from sb3_latent.cli_utils import RunWatch, int_at_least, known_errors, print_error, set_num_threads
+from sb3_latent.zoo.cli import ZooHelpFormatter, add_run_flags
 
 SETTINGS_HELP = (
     "learning_starts, train_freq, gradient_steps, batch_size, offline_fraction (e.g. 0.5: half of every batch from "
     "the dataset), noise_std, learning_rate, critic_warmup_steps, n_action_candidates, selection_temperature, "
-    "buffer_size"
+    "buffer_size, cvae_update_freq (PLAS: env steps between CVAE updates on the buffer; 0, the default: frozen), "
+    "cvae_gradient_steps, cvae_batch_size, cvae_learning_rate"
 )
 
 
@@ -35,7 +37,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--run", required=True, metavar="RUN_DIR", help="a run folder of `sb3-latent train` (required)")
     p.add_argument(
         "--n-timesteps",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=None,
         metavar="N",
         help="env steps to fine-tune for (default: none, it is required; with --resume: the run's own)",
@@ -48,11 +50,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="runs live in LOG_DIR/finetune-ALGO/<dataset slug>_<N>/ (default: the LOG_DIR of RUN_DIR)",
     )
     p.add_argument(
-        "--seed", type=_int_at_least(0), default=None, metavar="S", help="random seed (default: RUN_DIR's)"
+        "--seed", type=int_at_least(0), default=None, metavar="S", help="random seed (default: RUN_DIR's)"
     )
     p.add_argument(
         "--eval-freq",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=5_000,
         metavar="N",
         help="evaluate (and checkpoint) every N env steps; 0: only before the first and after the last",
@@ -72,16 +74,20 @@ def _run_finetune(args: argparse.Namespace) -> int:
     from sb3_latent.zoo.config import parse_hyperparams_arg
     from sb3_latent.zoo.validation import check_device
 
+    watch = None
     try:
         check_device(args.device)
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(FinetuneArgs) if f.name in vars(args)}
+        watch = _watch(args)
+        set_num_threads(args.num_threads)  # before the model is loaded (rl-zoo's --num-threads)
         finetune_run(FinetuneArgs(**{**values, "hyperparams": parse_hyperparams_arg(args.hyperparams)}))
     except KeyboardInterrupt:
         folder = f" -f {args.log_folder}" if args.log_folder else ""
-        print(f"\nInterrupted. Continue this run with:\n  sb3-latent finetune --run {args.run}{folder} --resume",
+        exp_id = watch.exp_id_flag() if watch is not None else ""
+        print(f"\nInterrupted. Continue this run with:\n  sb3-latent finetune --run {args.run}{folder} --resume{exp_id}",
               file=sys.stderr)  # fmt: skip
         return 130
-    except (*_known_errors(), FinetuneError) as exc:
+    except (*known_errors(), FinetuneError) as exc:
         return print_error("finetune", exc)
     except RuntimeError as exc:
         if type(exc).__name__ == "CriticDivergenceError":
@@ -89,3 +95,18 @@ def _run_finetune(args: argparse.Namespace) -> int:
             return 1
         raise
     return 0
+
+
+def _watch(args: argparse.Namespace) -> RunWatch | None:
+    """The :class:`~sb3_latent.cli_utils.RunWatch` of the fine-tune's folder ``LOG_DIR/finetune-ALGO/``, read from
+    RUN_DIR's ``args.yml``; None when RUN_DIR is no run folder (``finetune_run`` says so)."""
+    from sb3_latent.zoo.runs import read_yaml
+
+    source = Path(args.run)
+    try:
+        saved = read_yaml(source / "args.yml")
+        algo, dataset = str(saved.get("finetune_of") or saved["algo"]), str(saved["dataset"])
+    except Exception:  # noqa: BLE001 - not a run folder: finetune_run raises the error that says so
+        return None
+    seed = args.seed if args.seed is not None else saved.get("seed")  # the fine-tune's seed: --seed, else RUN_DIR's
+    return RunWatch(args.log_folder or source.parent.parent, f"finetune-{algo}", dataset, args.resume, args.exp_id, seed)

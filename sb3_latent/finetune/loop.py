@@ -25,14 +25,17 @@ from sb3_latent.atomic import save_model
 from sb3_latent.bc import BC
 from sb3_latent.checkpoints import CHECKPOINT_PREFIX, AtomicCheckpointCallback, DeferredInterrupt, checkpoint_path
 from sb3_latent.data import OfflineData
+from sb3_latent.data.spaces import scale_action
 from sb3_latent.evaluation import OfflineEvalCallback, vec_env
-from sb3_latent.finetune.adapt import bc_as_td3, env_action_recorder, scaled_decoder
+from sb3_latent.finetune.adapt import bc_as_td3, env_action_recorder, env_action_space, scaled_decoder
 from sb3_latent.finetune.buffers import MixedReplayBuffer, mixed_replay_buffer
 from sb3_latent.finetune.callbacks import GradientStepLogger, OnlineStart, StopOnInterrupt, online_gradient_steps
+from sb3_latent.finetune.cvae import CVAEUpdateCallback, OnlineCVAE
 from sb3_latent.finetune.journal import OnlineRecorder, TransitionJournal
 from sb3_latent.finetune.online_data import JOURNAL_DIR, ONLINE_DATASET_DIR, open_online_dataset
 from sb3_latent.finetune.settings import FinetuneError, FinetuneSettings, configure
 from sb3_latent.offline import check_model_matches
+from sb3_latent.plas.agent import CVAE_FILE
 from sb3_latent.plas.wrapper import find_latent_wrapper
 
 CHECKPOINT_DIR = "checkpoints"
@@ -79,13 +82,18 @@ def _check_env(model: OffPolicyAlgorithm, env: gym.Env | VecEnv, what: str) -> N
 
 def _recorder(
     save_dir: Path, freq: int, start_step: int, buffer: MixedReplayBuffer, model: OffPolicyAlgorithm,
-    env: gym.Env | VecEnv, data: OfflineData | ReplayBuffer,
+    env: gym.Env | VecEnv, data: OfflineData | ReplayBuffer, recorded_env_actions: bool = False,
 ) -> OnlineRecorder:  # fmt: skip
-    """The run's journal cut at ``start_step`` (its transitions back in ``buffer``), its dataset rewritten, the recorder."""
+    """The run's journal cut at ``start_step`` (its transitions back in ``buffer``), its dataset rewritten, the recorder.
+
+    ``recorded_env_actions``: the buffer takes the journal's env actions as they are, not decoded
+    again (the CVAE was updated since they were taken).
+    """
     journal = TransitionJournal(save_dir / JOURNAL_DIR)
     rows = journal.cut(start_step)
     if len(rows.get("rewards", ())):
-        buffer.extend(rows)
+        taken = scale_action(env_action_space(env), rows["env_actions"]) if recorded_env_actions else None
+        buffer.extend(rows, env_actions=taken)
     dataset = open_online_dataset(save_dir / ONLINE_DATASET_DIR, model, env, data)
     dataset.add(rows)
     return OnlineRecorder(journal, freq, dataset, env_action_recorder(env))
@@ -122,6 +130,9 @@ def finetune(
         a full SB3 replay buffer of it.
     :param n_env_steps: env steps of the whole fine-tune run (with ``resume``: including those done).
     :param settings: :class:`FinetuneSettings`; ``setting_overrides`` are its fields by keyword.
+        PLAS's CVAE stays frozen unless ``cvae_update_freq > 0`` (:mod:`sb3_latent.finetune.cvae`:
+        the policy's, ``env``'s and ``eval_env``'s copies updated together, the buffer re-encoded,
+        ``save_dir/cvae.safetensors`` rewritten with each checkpoint).
     :param eval_env: evaluated before the first step (the offline score), every ``eval_freq`` env
         steps and at the end, ``n_eval_episodes`` episodes each (``evaluations.npz`` in ``save_dir``).
     :param save_dir: the run's folder: ``checkpoints/`` every ``checkpoint_freq`` env steps (default
@@ -145,6 +156,8 @@ def finetune(
             raise FinetuneError("eval_env must be an env of its own: evaluating in the training env would cut its episodes.")
         _check_env(model, eval_env, "eval_env")
     settings = settings.resolved(model, from_bc)
+    # before the buffer: the wrappers get the policy's CVAE (a checkpoint's) and encode the dataset with it
+    online_cvae = OnlineCVAE(model, (env, eval_env), settings) if settings.cvae_update_freq else None
     capacity = settings.buffer_size or max(n_env_steps, 1)
     buffer = mixed_buffer(model, env, data, capacity, settings.offline_fraction)
     configure(model, settings)
@@ -155,7 +168,16 @@ def finetune(
     start_step = int(model.num_timesteps) if resume else 0
 
     freq = checkpoint_freq or eval_freq or 10_000
-    recorder = None if save_dir is None else _recorder(Path(save_dir), freq, start_step, buffer, model, env, data)
+    recorder = None if save_dir is None else _recorder(Path(save_dir), freq, start_step, buffer, model, env, data,
+                                                       recorded_env_actions=online_cvae is not None)  # fmt: skip
+    cvae_callback = None
+    if online_cvae is not None:
+        online_cvae.buffer = buffer
+        if resume:  # the journal's latents were chosen for the CVAE of their time
+            online_cvae.reencode()
+        cvae_callback = CVAEUpdateCallback(online_cvae, freq, None if save_dir is None else Path(save_dir) / CVAE_FILE,
+                                           resumed=resume)  # fmt: skip
+        cvae_callback.n_calls = start_step
     interrupt = DeferredInterrupt()
     eval_callback = None
     if eval_env is not None:
@@ -175,7 +197,7 @@ def finetune(
         cb.n_calls = start_step
     user = list(callback) if isinstance(callback, list) else ([callback] if callback else [])
     start = OnlineStart(None if resume else eval_callback, 0 if resume else settings.critic_warmup_steps, resumed=resume)
-    chained = CallbackList([start, *user, *own])
+    chained = CallbackList([*([cvae_callback] if cvae_callback else []), start, *user, *own])
 
     with interrupt:
         OffPolicyAlgorithm.learn(model, max(0, n_env_steps - start_step), callback=chained, log_interval=log_interval,
@@ -183,6 +205,8 @@ def finetune(
     if interrupt.pending:
         if recorder is not None and save_dir is not None:
             recorder.flush()
+            if cvae_callback is not None:
+                cvae_callback.save()
             path = save_model(model, checkpoint_path(Path(save_dir) / CHECKPOINT_DIR, model.num_timesteps))
             print(f"\nInterrupted at env step {model.num_timesteps}; checkpoint saved to {path}", file=sys.stderr)
         raise KeyboardInterrupt
@@ -190,6 +214,8 @@ def finetune(
         eval_callback.evaluate_now()
     if recorder is not None:
         recorder.finish()
+    if cvae_callback is not None:
+        cvae_callback.save()
     model.finetune_stats = {  # type: ignore[attr-defined]
         "env_steps": int(model.num_timesteps),
         "gradient_steps": online_gradient_steps(model),
@@ -197,5 +223,6 @@ def finetune(
         "offline_transitions": buffer.n_offline,
         "online_transitions": buffer.n_online,
         "online_episodes": None if recorder is None or recorder.dataset is None else recorder.dataset.n_episodes,
+        "cvae_updates": None if online_cvae is None else online_cvae.n_updates,
     }
     return model

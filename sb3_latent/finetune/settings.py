@@ -51,6 +51,17 @@ class FinetuneSettings:
     selection_temperature: float | None = None
     #: room for online transitions (None: the online budget, so none is ever dropped)
     buffer_size: int | None = None
+    #: PLAS: env steps between two updates of the CVAE on the growing buffer (0: the CVAE stays frozen). Only
+    #: for a critic on decoded actions (variant stock or reference, plas_p too); after each update every copy
+    #: of the CVAE (policy, env and eval env wrappers) gets the new weights and the buffer's latents are
+    #: re-encoded from the env actions taken (see :mod:`sb3_latent.finetune.cvae`)
+    cvae_update_freq: int = 0
+    #: PLAS: the CVAE's gradient steps per update (Adam, the CVAE's own loss, KL weight 0.5 as ``train_cvae``'s)
+    cvae_gradient_steps: int = 1_000
+    #: PLAS: minibatch of (observation, env action) pairs per CVAE step, drawn as the buffer draws its batches
+    cvae_batch_size: int = 100
+    #: PLAS: the CVAE's Adam learning rate online (``train_cvae``'s default)
+    cvae_learning_rate: float = 1e-4
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> FinetuneSettings:
@@ -66,12 +77,13 @@ class FinetuneSettings:
     def check(self) -> None:
         """Raise :class:`FinetuneError` naming the first setting out of range."""
         at_least = {"learning_starts": 0, "train_freq": 1, "gradient_steps": 0, "batch_size": 1,
-                    "critic_warmup_steps": 0, "n_action_candidates": 1, "buffer_size": 1}  # fmt: skip
+                    "critic_warmup_steps": 0, "n_action_candidates": 1, "buffer_size": 1, "cvae_update_freq": 0,
+                    "cvae_gradient_steps": 1, "cvae_batch_size": 1}  # fmt: skip
         for name, low in at_least.items():
             value = getattr(self, name)
             if value is not None and (not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value < low):
                 raise FinetuneError(f"{name} must be an integer >= {low}, got {value!r}.")
-        for name in ("noise_std", "learning_rate", "selection_temperature", "offline_fraction"):
+        for name in ("noise_std", "learning_rate", "selection_temperature", "offline_fraction", "cvae_learning_rate"):
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value)):
                 raise FinetuneError(f"{name} must be a number, got {value!r}.")
@@ -79,7 +91,7 @@ class FinetuneSettings:
             raise FinetuneError(f"offline_fraction must be in [0, 1] (or None: uniform), got {self.offline_fraction}.")
         if self.noise_std is not None and self.noise_std < 0:
             raise FinetuneError(f"noise_std must be >= 0, got {self.noise_std}.")
-        for name in ("learning_rate", "selection_temperature"):
+        for name in ("learning_rate", "selection_temperature", "cvae_learning_rate"):
             value = getattr(self, name)
             if value is not None and value <= 0:
                 raise FinetuneError(f"{name} must be > 0, got {value}.")
@@ -87,11 +99,14 @@ class FinetuneSettings:
     def resolved(self, model: OffPolicyAlgorithm, from_bc: bool = False) -> FinetuneSettings:
         """These settings with every default filled in for ``model`` (what the run's summary records).
 
-        :raises FinetuneError: a setting ``model`` has no use for (candidates of a non-diffusion policy).
+        :raises FinetuneError: a setting ``model`` has no use for (candidates of a non-diffusion policy,
+            CVAE updates of anything but a PLAS whose critic judges decoded actions).
         """
         for name in ("n_action_candidates", "selection_temperature"):
             if getattr(self, name) is not None and not hasattr(model.policy, name):
                 raise FinetuneError(f"{name} is a setting of diffusion policies; {type(model).__name__} has none.")
+        if self.cvae_update_freq:
+            check_cvae_updates(model)
         return dataclasses.replace(
             self,
             batch_size=int(self.batch_size or model.batch_size),
@@ -100,6 +115,20 @@ class FinetuneSettings:
                 (BC_CRITIC_WARMUP_STEPS if from_bc else 0) if self.critic_warmup_steps is None else self.critic_warmup_steps
             ),
         )
+
+
+def check_cvae_updates(model: OffPolicyAlgorithm) -> None:
+    """Raise :class:`FinetuneError` unless ``model`` is a PLAS whose policy decodes latents (so holds the CVAE).
+
+    A latent critic ``Q(s, z)`` (``variant=latent_critic``) is refused: every CVAE update changes
+    which action each z means, so what it learned would silently stop holding. A critic on decoded
+    actions ``Q(s, D(s, z))`` (stock, reference, PLAS+P) judges env actions, which an update leaves alone.
+    """
+    if not hasattr(model.policy, "latent_decoder"):
+        raise FinetuneError(f"cvae_update_freq is a setting of PLAS (its CVAE); {type(model).__name__} has no CVAE.")
+    if model.policy.latent_decoder is None:
+        raise FinetuneError("cvae_update_freq needs PLAS's critic on decoded actions (variant stock or reference): "
+                            "a latent critic Q(s, z) would be invalidated by every CVAE update.")  # fmt: skip
 
 
 def default_noise_std(model: OffPolicyAlgorithm) -> float:

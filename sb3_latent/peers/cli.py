@@ -10,7 +10,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from sb3_latent.cli_utils import ERROR_EXIT_CODE, HelpFormatter
+from sb3_latent.cli_utils import ERROR_EXIT_CODE, HelpFormatter, add_num_threads_argument, set_num_threads
 from sb3_latent.peers import D3RLPY_ALGOS, D3RLPY_PREFIX
 
 PROG = "python -m sb3_latent.peers"
@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-freq", type=_steps, default=5_000, help="evaluate every N gradient steps; 0: only at the end")
     p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation")
     p.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    add_num_threads_argument(p)
     p.add_argument(
         "--hyperparams", nargs="+", type=_hyperparam, default=[], metavar="KEY:VALUE",
         help="d3rlpy config fields (conservative_weight:10, actor_encoder_factory:[400,300]), batch_size, "
@@ -64,6 +65,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         check_device(args.device)
+        set_num_threads(args.num_threads)  # as sb3-latent train: before the model is built
         from sb3_latent.peers.d3rlpy_runner import train_d3rlpy
 
         train_d3rlpy(

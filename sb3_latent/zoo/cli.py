@@ -5,7 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 
-from sb3_latent.cli_utils import HelpFormatter, print_error
+from sb3_latent.cli_utils import (
+    HelpFormatter,
+    RunWatch,
+    add_num_threads_argument,
+    int_at_least,
+    known_errors,
+    print_error,
+    set_num_threads,
+)
 from sb3_latent.registration import add_gym_packages_argument
 
 ALGO_HELP = (
@@ -32,26 +40,6 @@ def _algo(value: str) -> str:
         return get_algo(value).name
     except ConfigError as exc:
         raise argparse.ArgumentTypeError(str(exc).removeprefix(f"--algo {value}: ")) from None
-
-
-def _int_at_least(minimum: int):
-    def parse(value: str) -> int:
-        try:
-            number = int(value)
-        except ValueError:
-            try:  # 1e5, as YAML configs write step counts
-                as_float = float(value)
-            except ValueError:
-                as_float = float("nan")
-            if not as_float.is_integer():
-                raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value!r}") from None
-            number = int(as_float)
-        if number < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {value!r}")
-        return number
-
-    parse.__name__ = f"integer >= {minimum}"
-    return parse
 
 
 def _hyperparam(value: str) -> str:
@@ -120,7 +108,7 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--ope-fraction", type=float, default=0.1, metavar="F", help="fraction of whole episodes held out")
     p.add_argument(
-        "--ope-fqe-steps", type=_int_at_least(1), default=2_000, metavar="N", help="FQE gradient steps per evaluation"
+        "--ope-fqe-steps", type=int_at_least(1), default=2_000, metavar="N", help="FQE gradient steps per evaluation"
     )
     p.add_argument(
         "--select-by",
@@ -137,15 +125,15 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--n-timesteps",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=None,
         metavar="N",
         help="gradient steps, overriding the config's n_timesteps (default: the config's n_timesteps)",
     )
-    p.add_argument("--seed", type=_int_at_least(0), default=0, metavar="S", help="random seed")
+    p.add_argument("--seed", type=int_at_least(0), default=0, metavar="S", help="random seed")
     p.add_argument(
         "--eval-freq",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=5_000,
         metavar="N",
         help="evaluate (and checkpoint) every N gradient steps; 0: only at the end",
@@ -161,10 +149,10 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def add_run_flags(p: argparse.ArgumentParser, hyperparams_help: str, tensorboard_help: str, resume_help: str) -> None:
-    """The flags ``train`` shares with ``finetune``: --eval-episodes, --device, --hyperparams, -tb,
+    """The flags ``train`` shares with ``finetune``: --eval-episodes, --device, --num-threads, --hyperparams, -tb,
     --no-progress, --resume, --exp-id and --keep-checkpoints (the help texts that differ are given)."""
     p.add_argument(
-        "--eval-episodes", type=_int_at_least(1), default=10, metavar="N", help="episodes per evaluation"
+        "--eval-episodes", type=int_at_least(1), default=10, metavar="N", help="episodes per evaluation"
     )
     p.add_argument(
         "--device",
@@ -172,6 +160,7 @@ def add_run_flags(p: argparse.ArgumentParser, hyperparams_help: str, tensorboard
         default="auto",
         help="torch device; cuda or mps must be available (auto: cuda when it is, else cpu)",
     )
+    add_num_threads_argument(p)
     p.add_argument(
         "--hyperparams", nargs="+", type=_hyperparam, default=[], metavar="KEY:VALUE", help=hyperparams_help
     )
@@ -181,7 +170,7 @@ def add_run_flags(p: argparse.ArgumentParser, hyperparams_help: str, tensorboard
     _add_exp_id(p)
     p.add_argument(
         "--keep-checkpoints",
-        type=_int_at_least(1),
+        type=int_at_least(1),
         default=3,
         metavar="K",
         help="keep the newest K checkpoints (and the one of the best evaluation); older ones are deleted",
@@ -191,19 +180,11 @@ def add_run_flags(p: argparse.ArgumentParser, hyperparams_help: str, tensorboard
 def _add_exp_id(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--exp-id",
-        type=_int_at_least(0),
+        type=int_at_least(0),
         default=0,
         metavar="N",
         help="run number N of <dataset slug>_<N>; 0: the latest",
     )
-
-
-def _known_errors() -> tuple[type[BaseException], ...]:
-    from sb3_latent.data import DatasetError
-    from sb3_latent.registration import EnvIdError
-    from sb3_latent.zoo.config import ConfigError
-
-    return ConfigError, DatasetError, EnvIdError, FileNotFoundError
 
 
 def _run_train(args: argparse.Namespace) -> int:
@@ -211,9 +192,12 @@ def _run_train(args: argparse.Namespace) -> int:
     from sb3_latent.zoo.training import TrainArgs, train
     from sb3_latent.zoo.validation import check_device
 
+    watch = None
     try:
         check_device(args.device)
         hyperparams = parse_hyperparams_arg(args.hyperparams)
+        watch = RunWatch(args.log_folder, args.algo, args.dataset, args.resume, args.exp_id, args.seed)
+        set_num_threads(args.num_threads)  # before the model is built (rl-zoo's --num-threads)
         train_args = TrainArgs(
             algo=args.algo,
             dataset=args.dataset,
@@ -240,13 +224,14 @@ def _run_train(args: argparse.Namespace) -> int:
         )
         train(train_args)
     except KeyboardInterrupt:
+        exp_id = watch.exp_id_flag() if watch is not None else ""
         print(
             "\nInterrupted. Continue this run with:\n"
-            f"  sb3-latent train --algo {args.algo} --dataset {args.dataset} -f {args.log_folder} --resume",
+            f"  sb3-latent train --algo {args.algo} --dataset {args.dataset} -f {args.log_folder} --resume{exp_id}",
             file=sys.stderr,
         )
         return 130
-    except _known_errors() as exc:
+    except known_errors() as exc:
         return print_error("train", exc)
     except RuntimeError as exc:
         if type(exc).__name__ == "CriticDivergenceError":
@@ -269,7 +254,7 @@ def _enjoy_parser(sub: argparse._SubParsersAction) -> None:
     _add_run_selection(p)
     _add_exp_id(p)
     p.add_argument(
-        "--n-episodes", type=_int_at_least(1), default=10, metavar="K", help="episodes to roll out"
+        "--n-episodes", type=int_at_least(1), default=10, metavar="K", help="episodes to roll out"
     )
     p.add_argument("--deterministic", action="store_true", help="deterministic actions")
     p.add_argument("--render", action="store_true", help="render the env on screen (render_mode='human')")
@@ -298,7 +283,7 @@ def _run_enjoy(args: argparse.Namespace) -> int:
             record_video=args.record_video,
             gym_packages=args.gym_packages,
         )
-    except _known_errors() as exc:
+    except known_errors() as exc:
         return print_error("enjoy", exc)
     return 0
 
@@ -330,7 +315,7 @@ def _run_plot(args: argparse.Namespace) -> int:
 
     try:
         out = plot_runs(args.log_dirs, args.output)
-    except _known_errors() as exc:
+    except known_errors() as exc:
         return print_error("plot", exc)
     print(f"Wrote {out}")
     return 0
