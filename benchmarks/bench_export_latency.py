@@ -3,8 +3,8 @@
     python benchmarks/bench_export_latency.py --budget 3      # ~40 s here, writes results/export_latency.md
 
 Per algorithm, a model at its reference network sizes (``zoo_configs/*.yml``; SAC, which has no
-config, at SB3's default 256-256) on the bundled Hopper dataset (11-d observations, 3-d actions);
-DQS and Diffusion-QL at T = 5, N = 50. Weights are untrained: latency does not depend on them.
+config, at SB3's default 256-256; TD3+BC and IQL 256-256, IQL acting with its Gaussian actor's mean)
+on the bundled Hopper dataset (11-d observations, 3-d actions); DQS and Diffusion-QL at T = 5, N = 50. Weights are untrained: latency does not depend on them.
 Each call maps one raw observation to one env action: ``predict(obs, deterministic=True)``
 (``PLASAgent.predict`` for PLAS), ``torch.jit.load(file)(obs, *noise)``, and onnxruntime's
 ``session.run`` with the noise drawn beforehand. One thread each (``torch.set_num_threads(1)``,
@@ -33,8 +33,10 @@ import sb3_latent
 from sb3_latent.bc import BC
 from sb3_latent.dqs import DQS, DiffusionBC, DiffusionQL
 from sb3_latent.export import export, predict_noise
+from sb3_latent.iql import IQL
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.plas import LatentActionWrapper, LatentTD3Policy, PLASAgent
+from sb3_latent.td3bc import TD3BC
 
 DATASET = "sb3-latent/hopper/mixed-v0"
 NET = [400, 300]  # bc.yml, td3.yml, plas.yml's TD3 stage
@@ -46,6 +48,15 @@ def _sb3(cls: type, net_arch: list[int]) -> Callable[[Any, Path], Any]:
 
 def _bc(data: Any, _: Path) -> Any:
     return BC("MlpPolicy", data.make_env(), dataset=data, device="cpu", policy_kwargs=data.normalization_policy_kwargs(net_arch=NET))
+
+
+def _td3bc(data: Any, _: Path) -> Any:  # td3bc.yml: 256-256, observations z-scored in the policy
+    return TD3BC("MlpPolicy", data.make_env(), dataset=data, device="cpu",
+                 policy_kwargs=data.normalization_policy_kwargs(net_arch=[256, 256]))
+
+
+def _iql(data: Any, _: Path) -> Any:  # iql.yml: 256-256, raw observations
+    return IQL("MlpPolicy", data.make_env(), dataset=data, device="cpu", policy_kwargs=dict(net_arch=[256, 256]))
 
 
 def _diffusion(cls: type) -> Callable[[Any, Path], Any]:
@@ -71,6 +82,8 @@ ALGORITHMS: dict[str, tuple[Callable[[Any, Path], Any], str]] = {
     "td3": (_sb3(TD3, NET), "400-300"),
     "ddpg": (_sb3(DDPG, NET), "400-300"),
     "sac": (_sb3(SAC, [256, 256]), "256-256 (SB3 default)"),
+    "td3bc": (_td3bc, "256-256"),
+    "iql": (_iql, "256-256 (Gaussian actor's mean)"),
     "plas": (_plas(0.0), "TD3 400-300 + CVAE decoder 750-750"),
     "plas_p": (_plas(0.05), "as plas, phi 0.05"),
     "dqs": (_diffusion(DQS), "T 5, N 50, 3x256 + LayerNorm critics, softmax"),

@@ -150,7 +150,8 @@ def train_cli(max_transitions: int, argv: list[str]) -> int:
 
 
 def one_job(spec: dict[str, Any]) -> None:
-    """Train one run with ``sb3-latent train``, then ``ope_run`` on its checkpoints (both FQE fits); a JSON of rows."""
+    """Train one run with ``sb3-latent train``, then ``ope_run`` on its checkpoints (both FQE fits, or
+    ``spec["fits"]``); a JSON of rows."""
     algo, dataset, seed, steps = spec["algo"], spec["dataset"], spec["seed"], spec["steps"]
     logs = Path(spec["logs"])
     result = logs / "ope_rows.json"
@@ -184,7 +185,7 @@ def one_job(spec: dict[str, Any]) -> None:
     fqe_kwargs = {"net_arch": tuple(spec["fqe_net_arch"]), "monte_carlo_steps": spec["fqe_mc_steps"],
                   "max_transitions": spec["fqe_max_transitions"]}  # fmt: skip
     rows = []
-    for fit in FITS:
+    for fit in spec.get("fits", FITS):  # bench_ope_d3rlpy.py fits on all transitions only
         t0 = time.perf_counter()
         rows += ope_run(
             run, checkpoints=True, fqe_steps=spec["fqe_steps"], fqe_fit=fit, device="cpu", fqe_kwargs=fqe_kwargs

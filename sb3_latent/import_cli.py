@@ -16,7 +16,7 @@ FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
 #: flags handed to import_log under their own names
 PASSED_ON = (
     "observation_prefix", "action_prefix", "next_observations_key", "next_observation_prefix", "episode_id_key",
-    "ref_min_score", "ref_max_score", "overwrite", "description", "author",
+    "ref_min_score", "ref_max_score", "overwrite", "description", "author", "truncate_last_episode",
 )
 
 
@@ -34,7 +34,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
             "      --terminations-key done --truncations-key none --episode-id-key run --action-low -1 --action-high 1\n\n"
             "Episodes end at the terminated/truncated steps (or where --episode-id-key changes). Without next\n"
             "observations, the last step of a truncated episode is dropped (no next observation is logged), as in\n"
-            "d3rlpy and D4RL. Spaces not given are inferred from the data's min/max, with a warning."
+            "d3rlpy and D4RL. A log whose last step is neither terminated nor truncated is an error unless\n"
+            "--truncate-last-episode. Spaces not given are inferred from the data's min/max, with a warning."
         ),
     )
     p.add_argument("file", metavar="FILE", help="the log: .npz arrays, or a .csv / .parquet table with a header")
@@ -58,6 +59,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ref-max-score", type=float, default=None, help="episode return of an expert policy")
     p.add_argument("--description", default=None)
     p.add_argument("--author", default=None)
+    p.add_argument("--truncate-last-episode", action="store_true",
+                   help="the log's last step has neither flag set: treat its end as a time limit (truncated)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset of that id")
     p.set_defaults(func=run_import)
 

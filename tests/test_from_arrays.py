@@ -70,13 +70,25 @@ def test_next_observations_keep_every_step_and_ids_define_episodes():
     assert data.timeouts.sum() == 3 and not data.terminations.any()
 
 
-@pytest.mark.filterwarnings("ignore:.*dropped the last step")
-def test_a_log_that_never_ends_is_truncated_with_a_warning():
+def test_a_log_that_never_ends_is_an_error_unless_asked_to_truncate_it():
     log = _log()
     log["terminations"][-1] = False
-    with pytest.warns(UserWarning, match=r"rows 8 to 11\) is neither terminated nor truncated"):
-        data = from_arrays(**log, action_space=BOX, observation_space=spaces.Box(-9, 9, (3,)))
+    with pytest.raises(DatasetError, match=r"rows 8 to 11\) is neither terminated nor truncated.*set the last "
+                                           r"step's truncation flag, or pass truncate_last_episode=True") as info:
+        _quiet(**log, action_space=BOX, observation_space=spaces.Box(-9, 9, (3,)))
+    assert "\n" not in str(info.value) and "--truncate-last-episode" in str(info.value)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        data = from_arrays(**log, action_space=BOX, observation_space=spaces.Box(-9, 9, (3,)), truncate_last_episode=True)
+    # no warning about the missing flag; only the usual one for the dropped last steps of truncated episodes
+    assert [str(w.message) for w in caught if "dropped" not in str(w.message)] == []
     np.testing.assert_array_equal(data.episode_lengths, [4, 3, 3])
+    assert data.timeouts[-1] and not data.terminations[-1]
+    # the same as flagging the last step truncated
+    flagged = _quiet(**{**log, "truncations": np.r_[log["truncations"][:-1], True]}, action_space=BOX,
+                     observation_space=spaces.Box(-9, 9, (3,)))
+    np.testing.assert_array_equal(data.observations, flagged.observations)
+    np.testing.assert_array_equal(data.truncations, flagged.truncations)
 
 
 def test_one_step_truncated_episodes_vanish_and_all_dropped_is_an_error():

@@ -140,6 +140,8 @@ def _npz(tmp_path, **change):
         ({}, ["--action-low", "-1", "-1", "-1"], r"give both the actions' low and high bounds"),
         ({}, ["--action-low", "-1", "-1", "-1", "--action-high", "1"], r"do not fit 2 action dimensions"),
         ({}, ["--action-low", "-0.5", "--action-high", "0.5"], r"actions lie outside the action space"),
+        (dict(terminations=np.arange(30) == 9), [], r"the last episode \(rows 20 to 29\) is neither terminated nor "
+                                                    r"truncated.*pass .*--truncate-last-episode"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(minari_root, tmp_path, capsys, change, flags, match):
@@ -166,6 +168,17 @@ def test_bad_files_and_ids(minari_root, tmp_path, capsys, argv, match):
     assert main(["import", *(subs.get(a, a) for a in argv)]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and re.search(match, err), err
+
+
+def test_truncate_last_episode_flag_ends_an_unflagged_log(minari_root, tmp_path, capsys):
+    path = _npz(tmp_path, terminations=np.arange(30) == 9)
+    assert main(["import", path, "--dataset", "imp/plant/open-v0", "--truncate-last-episode"]) == 0
+    err = capsys.readouterr().err
+    assert "neither terminated nor truncated" not in err
+    truncated = {**_log(), "terminations": np.arange(30) == 9, "truncations": np.isin(np.arange(30), (19, 29))}
+    data = sd.load("imp/plant/open-v0")
+    _same(data, _quiet(from_arrays, **truncated))  # as if the last step were flagged truncated
+    assert data.timeouts[-1] and not data.terminations[-1]
 
 
 def test_existing_id_needs_overwrite_and_overwrite_replaces(minari_root, tmp_path, capsys):
@@ -212,5 +225,6 @@ def test_help_names_every_flag(capsys):
     text = capsys.readouterr().out
     assert exit_info.value.code == 0
     for flag in ("--dataset", "--observations-key", "--truncations-key", "--episode-id-key", "--observation-prefix",
-                 "--action-prefix", "--action-low", "--ref-min-score", "--ref-max-score", "--overwrite", "--no-env"):
+                 "--action-prefix", "--action-low", "--ref-min-score", "--ref-max-score", "--overwrite", "--no-env",
+                 "--truncate-last-episode"):
         assert flag in text, flag

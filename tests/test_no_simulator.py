@@ -14,7 +14,21 @@ import pytest
 from sb3_latent.cli import main
 from sb3_latent.zoo.runs import load_run
 
-TINY = {"bc": [], "plas": ["cvae_n_timesteps:20", "cvae_hidden_sizes:[16]"], "dqs": ["n_action_candidates:2"]}
+_CVAE = ["cvae_n_timesteps:20", "cvae_hidden_sizes:[16]"]
+_SMALL = ['policy_kwargs:"dict(net_arch=[16])"']
+#: every --algo of ours, each at a tiny budget (the hyperparameters beside batch_size:16)
+TINY = {
+    "bc": [],
+    "plas": _CVAE,
+    "plas_p": [*_CVAE, "phi:0.05"],
+    "dqs": ["n_action_candidates:2"],
+    "diffusion_ql": ["n_action_candidates:2"],
+    "diffusion_bc": [],
+    "td3bc": _SMALL,
+    "iql": _SMALL,
+}
+#: no critic, so no TD error
+NO_CRITIC = ("bc", "diffusion_bc")
 
 
 def _plant_log(n_episodes: int = 10, length: int = 20, seed: int = 0) -> dict[str, np.ndarray]:
@@ -49,7 +63,7 @@ def test_train_without_an_env_evaluates_and_selects_by_ope(plant_id, tmp_path, a
     assert summary["evaluation"] == "ope" and summary["select_by"] == "ope" and summary["final_return"] is None
     assert np.isfinite(summary["final_ope_fqe_value"]) and summary["ope_best_timestep"] in (20, 40)
     assert np.isfinite(summary["final_ope_action_distance"])
-    assert (summary["final_ope_td_error"] is None) == (algo == "bc")  # BC has no critic
+    assert (summary["final_ope_td_error"] is None) == (algo in NO_CRITIC)
     ope = json.loads((run / "ope.json").read_text())
     assert [e["timestep"] for e in ope["evaluations"]] == [20, 40] and ope["best_timestep"] == summary["ope_best_timestep"]
     # the held-out episodes are recorded and were not trained on; the OPE-best model is best_model.zip

@@ -15,6 +15,10 @@ none recorded, so without ``next_observations``:
 - a **truncated** last step (time limit, or the log ends) is dropped, with a warning, and the
   step before it becomes the episode's last one, truncated (it bootstraps from the dropped step's
   observation). Pass ``next_observations`` to keep every step.
+
+A log whose last step is neither terminated nor truncated (without ``episode_ids``) is an error:
+set the last step's truncation flag, or pass ``truncate_last_episode=True`` (``sb3-latent import
+--truncate-last-episode``) to treat the log's end as a time limit.
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ def from_arrays(
     dataset_id: str | None = None,
     ref_min_score: float | None = None,
     ref_max_score: float | None = None,
+    truncate_last_episode: bool = False,
 ) -> OfflineData:
     """A dataset from ``N`` logged steps in time order (see the module docstring for next observations).
 
@@ -56,14 +61,17 @@ def from_arrays(
     :param next_observations: (N, ...) like ``observations``: every step is kept.
     :param episode_ids: (N,) a label per step (ints or strings); each episode's rows must be
         contiguous. Without them, an episode ends at every terminated or truncated step, and a
-        log whose last step is neither is treated as truncated there (with a warning).
+        log whose last step is neither is an error (see ``truncate_last_episode``).
     :param observation_space: default: a float32 Box of the data's per-dimension min/max (warning).
     :param action_space: a bounded Box; default: the data's per-dimension min/max (warning: SB3
         policies squash their actions into that box, so pass the true bounds when they are wider).
     :param ref_min_score: with ``ref_max_score``: episode returns of a poor and an expert policy,
         for normalized scores.
+    :param truncate_last_episode: A log whose last step is neither terminated nor truncated (no
+        ``episode_ids``): its last episode is treated as truncated at the end of the log instead of
+        raising (``--truncate-last-episode``).
     :raises DatasetError: one line saying what to change (lengths, dtypes, shapes, NaN/inf, flags,
-        episode ids, spaces, reference scores).
+        episode ids, a last episode with no end flag, spaces, reference scores).
     """
     name = dataset_id or "the log"
     given = {"observations": observations, "actions": actions, "rewards": rewards,
@@ -90,7 +98,7 @@ def from_arrays(
         )
     check_finite(name, {k: arr[k] for k in ("observations", "actions", "rewards", "next_observations") if k in arr}, "row")
     term, trunc = _flags(name, "terminations", arr["terminations"]), _flags(name, "truncations", arr["truncations"])
-    ends = _episode_ends(name, term, trunc, arr.get("episode_ids"))
+    ends = _episode_ends(name, term, trunc, arr.get("episode_ids"), truncate_last_episode)
     obs = arr["observations"]
     open_end = ends & ~term  # episodes cut short: no next observation after their last step
     keep = np.ones(n, dtype=bool)
@@ -174,20 +182,22 @@ def _flags(name: str, key: str, arr: np.ndarray) -> np.ndarray:
     return arr.astype(bool)
 
 
-def _episode_ends(name: str, term: np.ndarray, trunc: np.ndarray, ids: np.ndarray | None) -> np.ndarray:
+def _episode_ends(
+    name: str, term: np.ndarray, trunc: np.ndarray, ids: np.ndarray | None, truncate_last: bool = False
+) -> np.ndarray:
     """(N,) bool: the step is the last of its episode."""
     flagged = term | trunc
     if ids is None:
         ends = flagged.copy()
         if not ends[-1]:
-            start = int(np.flatnonzero(ends)[-1]) + 1 if ends.any() else 0
-            warnings.warn(
-                f"{name}: the last episode (rows {start} to {len(ends) - 1}) is neither terminated nor truncated; "
-                "treated as truncated at the end of the log.",
-                UserWarning,
-                stacklevel=3,
-            )
-            ends[-1] = True
+            if not truncate_last:
+                start = int(np.flatnonzero(ends)[-1]) + 1 if ends.any() else 0
+                raise DatasetError(
+                    f"{name}: the last episode (rows {start} to {len(ends) - 1}) is neither terminated nor truncated, "
+                    "so the log may stop mid-episode; set the last step's truncation flag, or pass "
+                    "truncate_last_episode=True (sb3-latent import: --truncate-last-episode) to treat it as truncated."
+                )
+            ends[-1] = True  # asked for: the log's end is a time limit
         return ends
     if ids.ndim != 1:
         raise DatasetError(f"{name}: episode_ids has shape {ids.shape}; it must be one label per step, shape (N,).")

@@ -137,6 +137,7 @@ def import_log(
     overwrite: bool = False,
     description: str | None = None,
     author: str | None = None,
+    truncate_last_episode: bool = False,
     **columns: Any,
 ) -> minari.MinariDataset:
     """Read a ``.npz`` / ``.csv`` / ``.parquet`` log and write it as the Minari dataset ``dataset_id``.
@@ -150,6 +151,8 @@ def import_log(
 
     :param action_space: a Box, or ``(low, high)``: numbers or one per action dimension
         (``--action-low`` / ``--action-high``), broadcast to the data's action dimensions.
+    :param truncate_last_episode: treat a last episode with neither flag set as truncated at the
+        end of the log (``--truncate-last-episode``) instead of raising.
     :raises DatasetError: bad input, one line saying what to change; nothing is written.
     :raises ImportError: a Parquet file without pandas/pyarrow.
     """
@@ -160,6 +163,7 @@ def import_log(
     data = from_arrays(
         **arrays, observation_space=observation_space, action_space=action_space,
         dataset_id=dataset_id, ref_min_score=ref_min_score, ref_max_score=ref_max_score,
+        truncate_last_episode=truncate_last_episode,
     )
     return write_dataset(
         data, dataset_id, overwrite=overwrite, author=author,
