@@ -6,6 +6,10 @@
 - :func:`latest_checkpoint` returns the newest checkpoint that opens as an SB3 zip, skipping
   (with a warning naming it) any that does not — e.g. a file left by an older version killed
   mid-write.
+- The temporary file of a save that was killed (``.rl_model_<N>_steps.zip.<pid>.tmp``) is never
+  taken for a checkpoint (only ``rl_model_<N>_steps.zip`` names are); the callback deletes such
+  leftovers of its folder when training starts (a new run or a resume) and whenever it prunes
+  (:func:`remove_stale_checkpoint_files`).
 - :class:`DeferredInterrupt` holds Ctrl-C until the current chunk of gradient steps is done,
   so the Ctrl-C checkpoint's step label equals the updates its weights have had.
 """
@@ -24,7 +28,7 @@ from typing import Any
 
 from stable_baselines3.common.callbacks import CheckpointCallback
 
-from sb3_latent.atomic import save_model
+from sb3_latent.atomic import remove_stale_temp_files, save_model
 
 CHECKPOINT_PREFIX = "rl_model"
 _PATTERN = re.compile(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")
@@ -51,6 +55,11 @@ def is_valid_checkpoint(path: str | Path) -> bool:
         return False
 
 
+def remove_stale_checkpoint_files(checkpoint_dir: str | Path) -> list[Path]:
+    """Delete the temporary files of checkpoint saves that never finished (a process killed mid-save)."""
+    return remove_stale_temp_files(checkpoint_dir, f"{CHECKPOINT_PREFIX}_*_steps.zip")
+
+
 def latest_checkpoint(checkpoint_dir: str | Path) -> Path | None:
     """The valid checkpoint with the most gradient steps in ``checkpoint_dir``; None when there is none."""
     for _, path in reversed(checkpoints(checkpoint_dir)):
@@ -75,6 +84,12 @@ class AtomicCheckpointCallback(CheckpointCallback):
             raise ValueError(f"keep must be >= 1 (or None to keep every checkpoint), got {keep}")
         self.keep, self.best_step = keep, best_step
 
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        removed = remove_stale_checkpoint_files(self.save_path)
+        if removed and self.verbose >= 1:
+            print(f"Removed {len(removed)} unfinished checkpoint file(s) of a killed save from {self.save_path}")
+
     def _on_step(self) -> bool:
         if self.n_calls % self.save_freq == 0:
             path = save_model(self.model, checkpoint_path(self.save_path, self.num_timesteps))
@@ -84,7 +99,11 @@ class AtomicCheckpointCallback(CheckpointCallback):
         return True
 
     def prune(self) -> list[Path]:
-        """Delete checkpoints beyond the newest ``keep`` (and the best one); returns the deleted paths."""
+        """Delete checkpoints beyond the newest ``keep`` (and the best one); returns the deleted paths.
+
+        Unfinished temporary files of killed saves are deleted too (whatever ``keep``), not returned.
+        """
+        remove_stale_checkpoint_files(self.save_path)
         if self.keep is None:
             return []
         found = checkpoints(self.save_path)

@@ -81,3 +81,39 @@ def test_grid_on_local_ray_isolates_a_failing_cell_and_skips_finished_ones(pendu
     assert [r.status for r in rerun] == ["skipped", "skipped"]
     files = write_report(results, tmp_path / "out")
     assert "| bc | " in files["table_md"].read_text() and files["failures"].exists()
+
+
+def test_success_rates_get_columns_only_when_a_cell_reports_one(tmp_path):
+    def goal(algo, seed, final_rate, best_rate, dataset="ds/maze-v0"):
+        r = _result(algo, seed, 1.0, 2.0)
+        r.summary.update(final_success_rate=final_rate, best_success_rate=best_rate)
+        return CellResult(Cell(AlgoSpec(algo, algo), dataset, seed), r.status, None, r.summary)
+
+    plain = [_result("plas", 0, 10.0, 20.0), _result("plas", 1, 30.0, 40.0)]
+    before = to_markdown(aggregate(plain))
+    assert "success" not in before and not any("success" in k for k in aggregate(plain)[0])
+    # a maze grid: three seeds with success rates, next to a dataset whose env reports none
+    results = [goal("plas", 0, 0.5, 0.7), goal("plas", 1, 1.0, 1.0), goal("plas", 2, 0.0, 0.4), *plain]
+    rows = aggregate(results)
+    maze = next(r for r in rows if r["dataset"] == "ds/maze-v0")
+    assert maze["final_success_mean"] == pytest.approx(0.5) and maze["final_success_std"] == pytest.approx(np.std([0.5, 1, 0]))
+    assert maze["best_success_mean"] == pytest.approx(0.7) and maze["best_success_std"] == pytest.approx(np.std([0.7, 1, 0.4]))
+    other = next(r for r in rows if r["dataset"] == "ds/a-v0")
+    assert np.isnan(other["final_success_mean"]) and np.isnan(other["best_success_std"])
+    table = to_markdown(rows).splitlines()
+    assert table[0] == ("| dataset | algorithm | final score | best score | final return | final success % | best success % "
+                        "| grad steps/s | wall s | peak MB | seeds |")  # fmt: skip
+    assert table[1].count("|") == table[0].count("|")
+    assert table[2] == "| ds/maze-v0 | plas | 1.0 ± 0.0 | 2.0 ± 0.0 | 10 ± 0 | 50 ± 41 | 70 ± 24 | 50.0 | 3 | 102 | 3 |"
+    assert table[3].startswith("| ds/a-v0 | plas | 20.0 ± 10.0 | 30.0 ± 10.0 | 200 ± 100 | - | - | 50.0 |")
+    # the plain rows keep their old cells
+    assert table[3].replace(" - | - |", "") == before.splitlines()[2]
+    # table.csv: the same columns; the suite table is unchanged by success rates
+    files = write_report(results, tmp_path / "out")
+    with open(files["table_csv"]) as f:
+        header = f.readline().strip().split(",")
+    assert header[header.index("final_return_std") + 1 : header.index("gradient_steps_per_s")] == [
+        "final_success_mean", "final_success_std", "best_success_mean", "best_success_std"]  # fmt: skip
+    assert "success" not in files["suite_md"].read_text()
+    plain_files = write_report(plain, tmp_path / "plain")
+    assert "success" not in plain_files["table_csv"].read_text() and "success" not in plain_files["table_md"].read_text()

@@ -172,3 +172,109 @@ def test_resume_takes_the_run_named_by_exp_id(pendulum_id, tmp_path, monkeypatch
     stopped = runs.new_run_dir(tmp_path, "bc", pendulum_id)  # run 2, killed at its very start
     assert training.train(n_timesteps=10, resume=True, exp_id=1, **common)["run_dir"] == first["run_dir"]
     assert training.train(n_timesteps=10, resume=True, exp_id=2, **common)["run_dir"] == str(stopped)
+
+
+def _dead_pid() -> int:
+    """The pid of a process that has ended (what a SIGKILLed save leaves in its temporary file's name)."""
+    proc = subprocess.Popen([sys.executable, "-c", "pass"])
+    proc.wait()
+    return proc.pid
+
+
+def test_a_killed_saves_temporary_file_is_removed_on_resume_and_never_taken_for_a_checkpoint(pendulum_id, tmp_path):
+    from stable_baselines3 import TD3
+
+    import sb3_latent.data as sd
+    from sb3_latent.offline import resume_offline, train_offline
+
+    data = sd.load(pendulum_id)
+    model = TD3("MlpPolicy", data.make_env(), batch_size=32, learning_starts=0, seed=0, policy_kwargs={"net_arch": [8]})
+    folder = tmp_path / "checkpoints"
+    train_offline(model, data, 20, checkpoint_dir=folder, checkpoint_freq=10, progress_bar=False)
+    whole = folder / "rl_model_20_steps.zip"
+    # a killed save of step 30 (a whole zip even, renamed never), one of this very pid (a recycled pid
+    # after a container restart), a live process's save in flight, and someone else's temporary file
+    dead = folder / f".rl_model_30_steps.zip.{_dead_pid()}.tmp"
+    dead.write_bytes(whole.read_bytes())
+    own = folder / f".rl_model_40_steps.zip.{os.getpid()}.tmp"
+    own.write_bytes(b"half")
+    live = folder / f".rl_model_50_steps.zip.{os.getppid()}.tmp"
+    live.write_bytes(b"in flight")
+    other = folder / f".notes.txt.{_dead_pid()}.tmp"
+    other.write_text("not ours")
+    assert [s for s, _ in checkpoints(folder)] == [10, 20] and latest_checkpoint(folder) == whole
+
+    resumed = resume_offline(TD3, folder, data.make_env(), data, 25, progress_bar=False, checkpoint_freq=10)
+    assert resumed.num_timesteps == 25  # from step 20, not from the temporary file of step 30
+    assert not dead.exists() and not own.exists()
+    assert live.exists() and other.exists()  # a live writer's file and files that are not checkpoints stay
+    # the callback's pruning removes them as well, once they are stale
+    os.utime(live, (time.time() - 2 * 3600,) * 2)
+    AtomicCheckpointCallback(10, str(folder), keep=None).prune()
+    assert not live.exists() and other.exists()
+
+
+def test_an_interrupted_agent_save_leaves_the_previous_agent(tmp_path):
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import TD3
+
+    from sb3_latent.models.cvae import ConditionalVAE
+    from sb3_latent.plas import LatentActionWrapper, LatentTD3Policy, load_plas_agent, save_plas_agent
+
+    inner = gym.make("Pendulum-v1")
+    obs = np.random.default_rng(0).uniform(-1, 1, (8, 3)).astype(np.float32)
+
+    def agent(seed):
+        torch.manual_seed(seed)  # a different CVAE and policy per seed
+        cvae_file = tmp_path / f"cvae_{seed}.safetensors"
+        ConditionalVAE(3, 1, hidden_sizes=(16,)).save(cvae_file)
+        env = LatentActionWrapper(inner, cvae_file)
+        return TD3(LatentTD3Policy, env, policy_kwargs=env.policy_kwargs(net_arch=[8]), seed=seed), env.cvae
+
+    folder = tmp_path / "agent"
+    save_plas_agent(folder, *agent(0), inner.action_space)
+    before = load_plas_agent(folder).predict(obs)[0]
+    model, cvae = agent(1)
+
+    def killed(file, *args, **kwargs):  # what a kill in the middle of writing the model leaves
+        file.write(b"PK half a zip")
+        raise KeyboardInterrupt
+
+    model.save = killed
+    with pytest.raises(KeyboardInterrupt):
+        save_plas_agent(folder, model, cvae, inner.action_space)
+    assert sorted(p.name for p in folder.iterdir()) == ["agent.json", "cvae.safetensors", "model.zip"]
+    np.testing.assert_array_equal(load_plas_agent(folder).predict(obs)[0], before)  # the previous agent, whole
+    cvae_path = cvae.path
+    del model.save  # the new agent, saved whole, replaces it
+    save_plas_agent(folder, model, cvae, inner.action_space)
+    assert cvae.path == cvae_path and sorted(p.name for p in folder.iterdir()) == ["agent.json", "cvae.safetensors", "model.zip"]
+    assert not np.allclose(load_plas_agent(folder).predict(obs)[0], before)
+
+
+def test_train_resume_skips_a_truncated_newest_checkpoint_and_finishes(pendulum_id, child_env, tmp_path):
+    args = [*TRAIN, "--dataset", pendulum_id, "-f", str(tmp_path / "logs")]
+    run = tmp_path / "logs" / "bc" / "test-pendulum-random-v0_1"
+    first = _run(args, child_env)
+    assert first.returncode == 0, first.stderr
+    # what a kill while writing the last checkpoint (by a version without atomic saves) leaves
+    (run / "summary.json").unlink()
+    (run / "final_model.zip").unlink()
+    newest = run / "checkpoints" / f"rl_model_{N}_steps.zip"
+    newest.write_bytes(newest.read_bytes()[:1000])
+    stray = run / "checkpoints" / f".rl_model_{N + FREQ}_steps.zip.{_dead_pid()}.tmp"  # a killed save's leftover
+    stray.write_bytes((run / "checkpoints" / f"rl_model_{N - FREQ}_steps.zip").read_bytes())
+    stray_summary = run / f".summary.json.{_dead_pid()}.tmp"  # and a killed summary write's
+    stray_summary.write_text("{")
+
+    resumed = _run([*args, "--resume"], child_env)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"Skipping {newest}" in resumed.stderr and "not a whole SB3 checkpoint" in resumed.stderr
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["resumed_from"] == N - FREQ and summary["n_timesteps"] == N
+    assert not stray.exists() and not stray_summary.exists()
+    with np.load(run / "evaluations.npz") as ev:
+        assert ev["timesteps"].tolist() == list(range(FREQ, N + 1, FREQ))
+    final, _, _ = load_from_zip_file(run / "final_model.zip", device="cpu", print_system_info=False)
+    assert final["_n_updates"] == N and is_valid_checkpoint(newest)  # rewritten whole by the resumed run

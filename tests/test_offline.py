@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from stable_baselines3 import SAC, TD3
@@ -151,3 +153,101 @@ def test_a_ready_buffer_carries_the_normalized_score(pendulum_id, tmp_path):
                   n_eval_episodes=1, eval_log_path=str(tmp_path), progress_bar=False)
     evals = np.load(tmp_path / "evaluations.npz")
     np.testing.assert_allclose(evals["normalized_scores"], data.normalized_score(evals["results"]))
+
+
+# --- success detection (goal envs) -------------------------------------------------------------
+
+
+def test_episode_success_reads_each_envs_signal():
+    from sb3_latent.evaluation import episode_success
+
+    # SB3's is_success (HER, most goal envs): the last step's value
+    assert episode_success({"is_success": True}) is True
+    assert episode_success({"is_success": 0.0}) is False
+    assert episode_success({"is_success": False}, reached=True) is False  # is_success is final, not "any step"
+    # Minari's mazes: info["success"] at the last step, or reached at an earlier one
+    assert episode_success({"success": np.bool_(True)}) is True
+    assert episode_success({"success": False}) is False
+    assert episode_success({"success": False}, reached=True) is True
+    # FrankaKitchen: every task of the episode completed
+    assert episode_success({"tasks_to_complete": []}) is True
+    assert episode_success({"tasks_to_complete": ["microwave"], "episode_task_completions": ["kettle"]}) is False
+    # no success signal at all: None, never a failure
+    assert episode_success({}) is None
+    assert episode_success({"TimeLimit.truncated": True, "terminal_observation": np.zeros(3)}, reached=True) is None
+
+
+class _Signals(gym.Wrapper):
+    """Pendulum for 4 steps, its infos carrying one env's success signal (``form``) or none."""
+
+    def __init__(self, form: str | None):
+        super().__init__(gym.make("Pendulum-v1", max_episode_steps=4))
+        self.form, self.t = form, 0
+
+    def reset(self, **kwargs):
+        self.t = 0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.t += 1
+        at_2, last = self.t == 2, terminated or truncated
+        if self.form == "is_success":  # reached at step 2, lost by the end: SB3 counts the last step only
+            info["is_success"] = at_2
+        elif self.form == "success":  # a maze: reached at step 2, moved on after (the mazes do not stop there)
+            info["success"] = at_2
+        elif self.form == "kitchen_done":
+            info["tasks_to_complete"] = [] if self.t >= 3 else ["kettle"]
+        elif self.form == "kitchen_undone":
+            info["tasks_to_complete"] = ["kettle"] if last else []
+        return obs, reward, terminated, truncated, info
+
+
+@pytest.mark.parametrize(
+    "form, rate", [("is_success", 0.0), ("success", 1.0), ("kitchen_done", 1.0), ("kitchen_undone", 0.0), (None, None)]
+)
+def test_the_evaluation_reports_each_envs_success_rate_and_none_without_a_signal(pendulum_id, tmp_path, form, rate):
+    data = sd.load(pendulum_id)
+    model = _td3(data)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    train_offline(model, data, 4, eval_env=_Signals(form), eval_freq=2, n_eval_episodes=3, log_interval=2,
+                  eval_log_path=str(tmp_path), progress_bar=False)  # fmt: skip
+    with np.load(tmp_path / "evaluations.npz") as evals:
+        assert evals["timesteps"].tolist() == [2, 4]
+        if rate is None:
+            assert "successes" not in evals
+        else:
+            assert evals["successes"].shape == (2, 3) and np.all(evals["successes"] == rate)
+    with open(tmp_path / "progress.csv") as f:
+        rows = list(csv.DictReader(f))
+    logged = [float(r["eval/success_rate"]) for r in rows if r.get("eval/success_rate")]
+    assert logged == ([] if rate is None else [rate, rate])  # eval/success_rate, once per evaluation
+
+
+def test_a_run_that_reaches_its_goals_reports_a_success_rate(minari_root, pendulum_id, tmp_path):
+    """BC on scripted expert DictPoint data (straight to the goal) succeeds where a random policy does ~10 %."""
+    import json
+
+    from sb3_latent.collect import BehaviourPolicy, collect
+    from sb3_latent.zoo.training import train
+
+    class Expert(BehaviourPolicy):
+        def check(self) -> None:
+            pass
+
+        def make(self, env, rng):
+            return lambda obs: np.clip((obs["desired_goal"] - obs["achieved_goal"]) / 0.3, -1, 1).astype(np.float32)
+
+    collect("sb3_latent_test/DictPoint-v0", "test/dictpoint/expert-v0", [Expert("expert", 1000)], progress_bar=False,
+            overwrite=True)  # fmt: skip
+    common = dict(log_folder=str(tmp_path), eval_freq=0, eval_episodes=10, no_progress=True, verbose=0, device="cpu")
+    summary = train(algo="bc", dataset="test/dictpoint/expert-v0", n_timesteps=500,
+                    hyperparams={"batch_size": 64, "policy_kwargs": "dict(net_arch=[32, 32])"}, **common)  # fmt: skip
+    on_disk = json.loads((Path(summary["run_dir"]) / "summary.json").read_text())
+    assert on_disk["final_success_rate"] == on_disk["best_success_rate"] == summary["final_success_rate"]
+    assert on_disk["final_success_rate"] >= 0.8
+    with np.load(Path(summary["run_dir"]) / "evaluations.npz") as evals:
+        assert evals["successes"].shape == (1, 10)
+    # an env without a success signal: no success rate at all
+    plain = train(algo="bc", dataset=pendulum_id, n_timesteps=5, **{**common, "eval_episodes": 1})
+    assert plain["final_success_rate"] is None and plain["best_success_rate"] is None

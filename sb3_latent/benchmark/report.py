@@ -37,13 +37,31 @@ def group_cells(
     return {key: (group, [r.summary for r in group if r.status in ("done", "skipped")]) for key, group in groups.items()}
 
 
+#: summary.json's success rates (goal envs: fractions of evaluation episodes) -> the row keys they aggregate to
+SUCCESS_KEYS = {"final_success_rate": "final_success", "best_success_rate": "best_success"}
+
+
+def has_success_rates(results: Sequence[CellResult]) -> bool:
+    """Whether any finished cell's summary reports a success rate (the tables then get success columns)."""
+    return any(s.get(key) is not None for _, ok in group_cells(results).values() for s in ok for key in SUCCESS_KEYS)
+
+
 def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
-    """One row per (dataset, algo): scores as mean and std over seeds (population std, as papers report)."""
+    """One row per (dataset, algo): scores as mean and std over seeds (population std, as papers report).
+
+    When any cell reports a success rate (goal envs), every row also has ``final_success_mean``,
+    ``final_success_std``, ``best_success_mean`` and ``best_success_std`` (fractions, as in
+    ``summary.json``; NaN for a row whose cells report none); otherwise those keys are absent.
+    """
+    success = has_success_rates(results)
     rows = []
     for (dataset, algo), (group, ok) in group_cells(results).items():
         final = mean_std([s.get("final_normalized_score") for s in ok])
         best = mean_std([s.get("best_normalized_score") for s in ok])
         ret = mean_std([s.get("final_return") for s in ok])
+        rates: dict[str, float] = {}
+        for key, name in SUCCESS_KEYS.items() if success else ():
+            rates[f"{name}_mean"], rates[f"{name}_std"] = mean_std([s.get(key) for s in ok])
         rows.append(
             {
                 "dataset": dataset,
@@ -57,6 +75,7 @@ def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
                 "best_score_std": best[1],
                 "final_return_mean": ret[0],
                 "final_return_std": ret[1],
+                **rates,
                 "gradient_steps_per_s": mean_std([s.get("gradient_steps_per_s") for s in ok])[0],
                 "wall_s": mean_std([s.get("wall_s") for s in ok])[0],
                 "peak_memory_mb": max([s.get("peak_memory_mb") or 0.0 for s in ok], default=float("nan")),
@@ -65,17 +84,35 @@ def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
     return rows
 
 
+def _percent(mean: float, std: float) -> str:
+    """A success rate (fraction) as ``80 ± 10`` percent; ``-`` when no cell of the row reports one."""
+    return "-" if not np.isfinite(mean) else f"{100 * mean:.0f} ± {100 * std:.0f}"
+
+
 def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
-    """The rows of :func:`aggregate` as a Markdown table, scores as mean ± std over seeds."""
-    head = "| dataset | algorithm | final score | best score | final return | grad steps/s | wall s | peak MB | seeds |"
-    lines = [head, "|---|---|---|---|---|---|---|---|---|"]
+    """The rows of :func:`aggregate` as a Markdown table, scores as mean ± std over seeds.
+
+    Rows with success rates (goal envs) add ``final success %`` and ``best success %`` after the
+    final return (``-`` for a row without); without any, the table is as before.
+    """
+    success = any("final_success_mean" in r for r in rows)
+    extra = " final success % | best success % |" if success else ""
+    head = f"| dataset | algorithm | final score | best score | final return |{extra} grad steps/s | wall s | peak MB | seeds |"
+    lines = [head, "|---|---|---|---|---|" + ("---|---|" if success else "") + "---|---|---|---|"]
     for r in rows:
         seeds = f"{r['seeds']}" + (f" ({r['failed']} failed)" if r["failed"] else "")
         seeds += f" ({r['missing']} not run yet)" if r.get("missing") else ""
+        rates = ""
+        if success:
+            rates = " | ".join(
+                _percent(r.get(f"{name}_mean", float("nan")), r.get(f"{name}_std", float("nan")))
+                for name in SUCCESS_KEYS.values()
+            ) + " |"  # fmt: skip
         lines.append(
             f"| {r['dataset']} | {r['algo']} | {r['final_score_mean']:.1f} ± {r['final_score_std']:.1f} "
-            f"| {r['best_score_mean']:.1f} ± {r['best_score_std']:.1f} | {r['final_return_mean']:.0f} ± {r['final_return_std']:.0f} "
-            f"| {r['gradient_steps_per_s']:.1f} | {r['wall_s']:.0f} | {r['peak_memory_mb']:.0f} | {seeds} |"
+            f"| {r['best_score_mean']:.1f} ± {r['best_score_std']:.1f} | {r['final_return_mean']:.0f} ± {r['final_return_std']:.0f} |"
+            + (f" {rates}" if success else "")
+            + f" {r['gradient_steps_per_s']:.1f} | {r['wall_s']:.0f} | {r['peak_memory_mb']:.0f} | {seeds} |"
         )
     return "\n".join(lines)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import json
 import os
+from contextlib import ExitStack
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,7 @@ from minari.serialization import deserialize_space, serialize_space
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_zip_file
 
+from sb3_latent.atomic import atomic_path
 from sb3_latent.data.spaces import flatten_observations, unscale_action
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.plas.decoding import LatentActionDecoder
@@ -37,6 +39,9 @@ def save_plas_agent(
     phi: float | None = None,
 ) -> None:
     """Save a PLAS agent to the folder ``path_dir``: ``model.zip``, ``cvae.safetensors``, ``agent.json``.
+
+    Crash-safe as every file the package writes: all three are written under temporary names and
+    renamed into place only when all are whole, so an interrupted save leaves the previous agent.
 
     Observation normalisation statistics travel inside both (the policy's features extractor and
     the CVAE's buffers). ``LatentActionWrapper.save_agent(path_dir, model)`` fills the spaces in.
@@ -66,10 +71,6 @@ def save_plas_agent(
     ):
         observation_space = None
 
-    path = cvae.path
-    cvae.save(os.path.join(path_dir, CVAE_FILE))
-    cvae.path = path  # keep pointing at the user's own file
-    model.save(os.path.join(path_dir, MODEL_FILE))
     algorithm = type(model)
     meta = {
         "format": _FORMAT,
@@ -82,8 +83,21 @@ def save_plas_agent(
         if observation_space is not None
         else None,
     }
-    with open(os.path.join(path_dir, AGENT_FILE), "w") as f:
-        json.dump(meta, f, indent=2)
+    # Every file goes to a temporary name first; only once all three are written are they renamed
+    # into place (agent.json last). A save that fails or is killed while writing leaves the
+    # previous agent as it was (and no half file); only a kill between the three renames mixes them.
+    with ExitStack() as stack:
+        agent_tmp, model_tmp, cvae_tmp = (
+            stack.enter_context(atomic_path(os.path.join(path_dir, name))) for name in (AGENT_FILE, MODEL_FILE, CVAE_FILE)
+        )
+        path = cvae.path
+        try:
+            cvae.save(cvae_tmp)
+        finally:
+            cvae.path = path  # keep pointing at the user's own file
+        with open(model_tmp, "wb") as f:
+            model.save(f)
+        agent_tmp.write_text(json.dumps(meta, indent=2))
 
 
 class PLASAgent:

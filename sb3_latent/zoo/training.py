@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_latent.atomic import atomic_copy, atomic_write_text, save_model
+from sb3_latent.atomic import atomic_copy, atomic_write_text, remove_stale_temp_files, save_model
 from sb3_latent.data import load
 from sb3_latent.evaluation import vec_env
 from sb3_latent.offline import latest_checkpoint, train_offline
@@ -343,6 +343,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
         model, model_env = algo.load(checkpoint, base_env, run_dir, parsed, device=args.device)
         train_data = algo.resume_data(model, data if validation is None else train_split, model_env, parsed)
         resumed_from = int(model.num_timesteps)
+        remove_stale_temp_files(run_dir)  # summary / evaluations / best model writes a kill cut short
 
     tb_dir = None
     if args.tensorboard_log:
