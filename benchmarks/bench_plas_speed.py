@@ -179,7 +179,8 @@ def main() -> None:
 
     plain = results["plain PyTorch loop (reference maths)"]
     lines = [
-        f"PLAS TD3-phase speed, `python benchmarks/bench_plas_speed.py --threads {args.threads} --steps {args.steps}` "
+        f"PLAS TD3-phase speed, `python benchmarks/bench_plas_speed.py --threads {args.threads} --steps {args.steps} "
+        f"--repeats {args.repeats}` "
         f"(CPU, {args.threads} torch threads, best of {args.repeats}, {time.strftime('%Y-%m-%d')}). Actor 400-300, decoder 750-750, "
         "twin critics 400-300, batch 256.",
         "",
