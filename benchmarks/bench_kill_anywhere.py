@@ -13,6 +13,7 @@ evaluation or saving alike). Per algorithm the table reports:
 - corrupted files met: checkpoints that did not open as whole SB3 zips when resuming.
 
     python benchmarks/bench_kill_anywhere.py --kills 20 --out benchmarks/results/kill_anywhere.md
+    python benchmarks/bench_kill_anywhere.py --algos td3bc iql --merge   # add rows to the table
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ from sb3_latent.checkpoints import checkpoints, is_valid_checkpoint
 ALGOS: dict[str, tuple[str, list[str]]] = {
     "bc": ("bc", []),
     "td3": ("td3", []),
+    "td3bc": ("td3bc", []),
+    "iql": ("iql", []),
     "sac": ("sac", []),
     "ddpg": ("ddpg", []),
     "plas": ("plas", ["cvae_n_timesteps:500", "cvae_hidden_sizes:[64,64]"]),
@@ -50,6 +53,7 @@ ALGOS: dict[str, tuple[str, list[str]]] = {
 #: label -> (gradient steps, checkpoint/eval interval): a run outlasts its kills (about 20 s of training per 1,000 steps of DQS)
 BUDGETS: dict[str, tuple[int, int]] = {
     "bc": (30_000, 1_000), "td3": (30_000, 1_000), "sac": (8_000, 400), "ddpg": (25_000, 1_000),
+    "td3bc": (30_000, 1_000), "iql": (20_000, 1_000),
     "plas": (10_000, 500), "plas_reference": (10_000, 500), "plas_p": (10_000, 500),
     "dqs": (4_000, 200), "diffusion_ql": (4_000, 200), "diffusion_bc": (6_000, 300),
 }  # fmt: skip
@@ -171,6 +175,7 @@ def main() -> int:
     p.add_argument("--freq", type=int, default=None, help="default: BUDGETS per algorithm")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="benchmarks/results/kill_anywhere.md")
+    p.add_argument("--merge", action="store_true", help="keep the other algorithms' rows of OUT's .json, replace these")
     args = p.parse_args()
     rng = random.Random(args.seed)
     rows = []
@@ -179,11 +184,16 @@ def main() -> int:
             n, freq = args.n_timesteps or BUDGETS[label][0], args.freq or BUDGETS[label][1]
             rows.append({**run_one(label, n, freq, args.kills, rng, Path(tmp)), "n": n, "freq": freq})
             print(json.dumps(rows[-1]), flush=True)
+    json_path = Path(args.out).with_suffix(".json")
+    if args.merge and json_path.exists():  # one table from runs made at different times, each row whole
+        fresh = {r["algo"] for r in rows}
+        rows = [r for r in json.loads(json_path.read_text()) if r["algo"] not in fresh] + rows
+        rows.sort(key=lambda r: list(ALGOS).index(r["algo"]) if r["algo"] in ALGOS else len(ALGOS))
     table = to_markdown(rows, args.kills)
     print(table)
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(table)
-    Path(args.out).with_suffix(".json").write_text(json.dumps(rows, indent=1))
+    json_path.write_text(json.dumps(rows, indent=1))
     return 0 if all(r["recovered"] and r["duplicated_evaluations"] == 0 for r in rows) else 1
 
 
