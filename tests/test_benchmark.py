@@ -63,6 +63,12 @@ def test_a_labelled_variant_parses_and_lives_in_its_own_folder(tmp_path):
         AlgoSpec.parse("x=plas:variant")
 
 
+def test_a_variants_list_value_keeps_its_commas():
+    spec = AlgoSpec.parse("plas_vae=plas:cvae_hidden_sizes=[750,750],max_latent_action=1.0,finetune.noise_std=0.2")
+    assert spec.hyperparams == (("cvae_hidden_sizes", "[750,750]"), ("max_latent_action", "1.0"))
+    assert spec.finetune_hyperparams == (("noise_std", "0.2"),)
+
+
 def test_grid_on_local_ray_isolates_a_failing_cell_and_skips_finished_ones(pendulum_id, tmp_path):
     pytest.importorskip("ray", reason="needs the distributed extra: pip install 'sb3-latent[distributed]'")
     from sb3_latent.benchmark import run_grid

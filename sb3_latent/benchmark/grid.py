@@ -23,6 +23,20 @@ from sb3_latent.zoo.runs import dataset_slug
 FINETUNE_PREFIX = "finetune."
 
 
+def _split_options(options: str) -> list[str]:
+    """``key=value,key=value`` split at the commas outside brackets, so ``sizes=[750,750]`` stays whole."""
+    items, depth, start = [], 0, 0
+    for i, ch in enumerate(options):
+        if ch in "[({":
+            depth += 1
+        elif ch in "])}":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            items.append(options[start:i])
+            start = i + 1
+    return [*items, options[start:]]
+
+
 @dataclass(frozen=True)
 class AlgoSpec:
     """An algorithm of the grid: a ``train --algo`` name, optionally a labelled variant of it.
@@ -50,7 +64,7 @@ class AlgoSpec:
             return cls(text, text)
         algo, options = split_algo(rest)  # a peer (d3rlpy:NAME) keeps its prefix
         pairs, online = [], []
-        for item in filter(None, options.split(",")):
+        for item in filter(None, _split_options(options)):
             key, eq, value = item.partition("=")
             if not eq:
                 raise ValueError(f"--algos {text!r}: expected key=value after '{algo}:', got {item!r}")
