@@ -36,3 +36,16 @@ def test_no_import_runs_back_up_to_the_analysis_or_benchmark_packages():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
     assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+
+
+def test_the_ope_room_stands_below_the_zoo():
+    """``zoo`` builds runs with OPE in them (``zoo.selection``), so OPE itself must not import ``zoo``."""
+    import subprocess
+
+    code = (
+        "import sys, sb3_latent.ope, sb3_latent.ope.signals, sb3_latent.ope.callback, sb3_latent.ope.fitted_q, "
+        "sb3_latent.ope.critics, sb3_latent.ope.split\n"
+        "print(sorted(m for m in sys.modules if m.startswith('sb3_latent.zoo')))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from sb3_latent.zoo.config import ConfigError
+from sb3_latent.errors import ConfigError
 
 
 class NoCriticError(ConfigError):

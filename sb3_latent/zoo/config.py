@@ -24,13 +24,11 @@ from typing import Any
 
 import yaml
 
+from sb3_latent.errors import ConfigError  # defined below the zoo (ope raises it too); imported from here too
+
 DEFAULT_KEY = "default"
 #: ``lin_<float>``: a learning rate decaying linearly to 0 over the run (rl-zoo's schedule syntax)
 _SCHEDULE = re.compile(r"^lin_(?P<value>[-+0-9.eE]+)$")
-
-
-class ConfigError(ValueError):
-    """A hyperparameter file, entry, key or value cannot be used; the message names it."""
 
 
 # ----------------------------------------------------------------------------------------------
