@@ -83,7 +83,7 @@ def known_errors() -> tuple[type[BaseException], ...]:
     """The errors a run command (``train``, ``enjoy``, ``plot``, ``finetune``) reports in one line, exit code 2."""
     from sb3_latent.data import DatasetError
     from sb3_latent.registration import EnvIdError
-    from sb3_latent.zoo.config import ConfigError
+    from sb3_latent.errors import ConfigError
 
     return ConfigError, DatasetError, EnvIdError, FileNotFoundError
 
