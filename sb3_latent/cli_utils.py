@@ -82,8 +82,8 @@ def set_num_threads(n: int) -> int:
 def known_errors() -> tuple[type[BaseException], ...]:
     """The errors a run command (``train``, ``enjoy``, ``plot``, ``finetune``) reports in one line, exit code 2."""
     from sb3_latent.data import DatasetError
-    from sb3_latent.registration import EnvIdError
     from sb3_latent.errors import ConfigError
+    from sb3_latent.registration import EnvIdError
 
     return ConfigError, DatasetError, EnvIdError, FileNotFoundError
 
