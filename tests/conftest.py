@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 
 # Tiny test networks run fastest on one thread, and spinning OpenMP threads stall each other
 # when the machine is shared; set before torch starts its thread pool.
@@ -15,6 +17,23 @@ from tests import envs  # noqa: E402
 
 torch.set_num_threads(1)
 envs.register()
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _private_tempdir():
+    """One temporary folder for the session, removed at its end: SB3 makes an ``SB3-<date>`` logger folder
+    per ``learn()`` without a log path and gymnasium-robotics writes maze XML files there, thousands of them
+    per suite. A short path, because Ray's sockets live under it too (at most 107 characters)."""
+    path = tempfile.mkdtemp(prefix="sb3l-tests-")
+    old_env, old_tempdir = os.environ.get("TMPDIR"), tempfile.tempdir
+    os.environ["TMPDIR"], tempfile.tempdir = path, path  # subprocesses read TMPDIR, this process tempfile.tempdir
+    yield path
+    tempfile.tempdir = old_tempdir
+    if old_env is None:
+        os.environ.pop("TMPDIR", None)
+    else:
+        os.environ["TMPDIR"] = old_env
+    shutil.rmtree(path, ignore_errors=True)
 
 
 @pytest.fixture(scope="session")
