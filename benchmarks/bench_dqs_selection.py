@@ -52,6 +52,7 @@ def main() -> None:
     parser.add_argument("run_dirs", nargs="+", help="trained DQS run folders (the seeds of one config)")
     parser.add_argument("--N", nargs="+", type=int, default=[10, 50], help="action candidates")
     parser.add_argument("--n-episodes", type=int, default=10)
+    parser.add_argument("--eval-seed", type=int, default=None, help="first episode's seed (default: the run's seed + 20,000)")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "dqs_selection.md")
     args = parser.parse_args()
 
@@ -60,14 +61,17 @@ def main() -> None:
     for run in args.run_dirs:
         for selection in SELECTIONS:
             for rec in evaluate_candidates(
-                run, args.N, args.n_episodes, latency_repeats=50, device="cpu", candidate_selection=selection
+                run, args.N, args.n_episodes, latency_repeats=50, device="cpu", seed=args.eval_seed,
+                candidate_selection=selection,
             ):
                 scores.setdefault((selection, rec["N"]), []).append(rec["normalized_score"])
                 latency.setdefault((selection, rec["N"]), []).append(rec["latency_ms"])
 
     lines = [
         f"DQS candidate selection, {len(args.run_dirs)} runs ({', '.join(args.run_dirs)}), "
-        f"{args.n_episodes} deterministic episodes per run, N and rule; CPU, {datetime.date.today()}.",
+        f"{args.n_episodes} deterministic episodes per run, N and rule"
+        + ("" if args.eval_seed is None else f" (eval seed {args.eval_seed})")
+        + f"; CPU, {datetime.date.today()}.",
         "",
         "| N | " + " | ".join(f"{s}: score" for s in SELECTIONS) + " | " + " | ".join(f"{s}: ms" for s in SELECTIONS) + " |",
         "|---|" + "---|" * (2 * len(SELECTIONS)),

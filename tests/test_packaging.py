@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import ast
+import subprocess
 import sys
 from pathlib import Path
 
@@ -23,29 +25,26 @@ def test_every_subpackage_is_listed_in_pyproject():
     assert sorted(p.name for p in (ROOT / "zoo_configs").glob("*.yml")), "zoo_configs/ has no YAML"
 
 
+def loaded_after_import(modules: list[str], prefixes: tuple[str, ...]) -> list[str]:
+    """The ``sb3_latent`` modules starting with one of ``prefixes`` that a fresh interpreter has loaded
+    after importing ``modules``."""
+    code = f"import sys, {', '.join(modules)}\nprint(sorted(m for m in sys.modules if m.startswith({prefixes!r})))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
+    return ast.literal_eval(out.stdout.strip().splitlines()[-1])
+
+
+OPE_MODULES = ["sb3_latent.ope", "sb3_latent.ope.signals", "sb3_latent.ope.callback", "sb3_latent.ope.fitted_q"]
+
+
 def test_no_import_runs_back_up_to_the_analysis_or_benchmark_packages():
     """The training, fine-tuning and OPE rooms stand on their own: importing them loads no ``sb3_latent.analysis``
     or ``sb3_latent.benchmark`` module (those sit at the top and import them, never the other way)."""
-    import subprocess
-
-    code = (
-        "import sys, sb3_latent.zoo.training, sb3_latent.finetune, sb3_latent.finetune.run, sb3_latent.ope, "
-        "sb3_latent.ope.signals, sb3_latent.ope.callback, sb3_latent.ope.fitted_q, sb3_latent.offline, "
-        "sb3_latent.evaluation\n"
-        "print(sorted(m for m in sys.modules if m.startswith(('sb3_latent.analysis', 'sb3_latent.benchmark'))))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
-    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+    modules = ["sb3_latent.zoo.training", "sb3_latent.finetune", "sb3_latent.finetune.run", *OPE_MODULES,
+               "sb3_latent.offline", "sb3_latent.evaluation"]  # fmt: skip
+    assert loaded_after_import(modules, ("sb3_latent.analysis", "sb3_latent.benchmark")) == []
 
 
 def test_the_ope_room_stands_below_the_zoo():
     """``zoo`` builds runs with OPE in them (``zoo.selection``), so OPE itself must not import ``zoo``."""
-    import subprocess
-
-    code = (
-        "import sys, sb3_latent.ope, sb3_latent.ope.signals, sb3_latent.ope.callback, sb3_latent.ope.fitted_q, "
-        "sb3_latent.ope.critics, sb3_latent.ope.split\n"
-        "print(sorted(m for m in sys.modules if m.startswith('sb3_latent.zoo')))"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, check=True)
-    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout
+    modules = [*OPE_MODULES, "sb3_latent.ope.critics", "sb3_latent.ope.split"]
+    assert loaded_after_import(modules, ("sb3_latent.zoo",)) == []
