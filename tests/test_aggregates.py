@@ -13,6 +13,7 @@ from sb3_latent.benchmark import AlgoSpec, Cell, CellResult, suite_markdown
 from sb3_latent.benchmark.aggregates import (
     aggregate_algos,
     interquartile_mean,
+    pooled,
     probability_of_improvement,
     probability_of_improvement_point,
     stratified_bootstrap_ci,
@@ -57,7 +58,17 @@ def test_bootstrap_is_stratified_by_task_and_seeded():
 def test_an_algorithm_missing_a_task_is_left_out_of_the_aggregates():
     rows, left_out = aggregate_algos({"x": {"a": [1.0, 2.0], "b": [3.0]}, "y": {"a": [1.0], "b": []}}, reps=50)
     assert [r.algo for r in rows] == ["x"] and left_out == ["y"]
-    assert rows[0].n_runs == 3 and rows[0].mean[0] == pytest.approx(2.0) and rows[0].median[0] == 2.0
+    # task b's one run weighs as much as task a's two: the mean of the task means, (1.5 + 3) / 2
+    assert rows[0].n_runs == 3 and rows[0].mean[0] == pytest.approx(2.25) and rows[0].median[0] == 2.5
+
+
+def test_tasks_weigh_the_same_whatever_their_seed_counts():
+    # 3 seeds of a task at 0 and 1 seed of one at 100: pooled as runs, the IQM would be 0 (the 100 trimmed)
+    uneven = {"many": [0.0, 0.0, 0.0], "one": [100.0]}
+    assert list(pooled(uneven)) == [0.0, 0.0, 0.0, 100.0, 100.0, 100.0]
+    assert stratified_bootstrap_ci(uneven, interquartile_mean, reps=50)[0] == pytest.approx(50.0)
+    even = {"a": [1.0, 2.0], "b": [3.0, 4.0]}
+    assert list(pooled(even)) == [1.0, 2.0, 3.0, 4.0]  # equal counts: rliable's pooling, unchanged
 
 
 def _cell(algo, dataset, seed, final, best=None, status="done"):

@@ -13,10 +13,14 @@
 
 Scores come as a ``{task: runs}`` mapping per algorithm (a task = a dataset, runs = its seeds'
 normalized scores); every algorithm compared must have every task, its seed count may differ.
+Every task weighs the same in the pooled statistics whatever its seed count (a grid in progress
+has 3 seeds on one dataset and 1 on another): before pooling, each task's runs are repeated up to
+the least common multiple of the counts. With equal counts that is rliable's pooling exactly.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -36,8 +40,14 @@ def interquartile_mean(scores: Sequence[float] | np.ndarray) -> float:
 
 
 def pooled(scores: TaskScores) -> np.ndarray:
-    """All runs' scores of all tasks, one flat array (tasks in sorted order)."""
-    return np.concatenate([np.asarray(scores[t], dtype=np.float64) for t in sorted(scores)])
+    """All runs' scores of all tasks, one flat array (tasks in sorted order), each task weighing the same.
+
+    A task's runs are repeated ``lcm(counts) / count`` times, so a task with 1 seed counts as much as
+    one with 3 (otherwise the tasks with more finished seeds would dominate the IQM).
+    """
+    runs = [np.asarray(scores[t], dtype=np.float64) for t in sorted(scores)]
+    common = math.lcm(*(r.size for r in runs))
+    return np.concatenate([np.repeat(r, common // r.size) for r in runs])
 
 
 def _resample(scores: TaskScores, rng: np.random.Generator) -> dict[str, np.ndarray]:

@@ -163,7 +163,7 @@ def suite_markdown(
     best_rows = {r.algo: r for r in aggregate_algos(best, reps=reps)[0]}
     lines += [
         "",
-        "Across datasets and seeds (every run's score pooled; 95 % stratified-bootstrap CIs, rliable style):",
+        "Across datasets and seeds (every run's score pooled, each dataset weighing the same; 95 % stratified-bootstrap CIs, rliable style):",
         "",
         "| algorithm | runs | IQM final | mean final | median final | IQM best |",
         "|---|---:|---|---|---|---|",
