@@ -109,7 +109,7 @@ def measure(obj: Any, obs: np.ndarray, tmp: Path, budget_s: float, repeats: int)
     """ms per call of predict, TorchScript and onnxruntime for one observation (obs_dim,)."""
     feeds = {"observations": obs[None]}
     if isinstance(obj, DQS):
-        feeds.update(predict_noise(obj, 1))
+        feeds.update(predict_noise(obj, obs[None]))
     options = ort.SessionOptions()
     options.intra_op_num_threads = options.inter_op_num_threads = 1
     session = ort.InferenceSession(str(export(obj, tmp / "policy.onnx")), options, providers=["CPUExecutionProvider"])

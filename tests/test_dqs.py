@@ -97,6 +97,23 @@ def test_deterministic_predict_repeats_and_leaves_the_global_rng_alone(data):
     assert not np.array_equal(model.predict(obs)[0], model.predict(obs)[0])
 
 
+def test_deterministic_noise_is_a_function_of_each_observation_not_of_its_place_in_the_batch(data):
+    # One noise for every state (a generator re-seeded per call) makes a one-candidate policy a
+    # biased one: each observation gets its own noise, the same wherever it comes in a batch.
+    model = DQS("DiffusionPolicy", Bandit(), dataset=data, n_action_candidates=1, policy_kwargs=TINY, seed=0)
+    obs = data.observations[:200]
+    actions = model.predict(obs, deterministic=True)[0]
+    np.testing.assert_array_equal(model.predict(obs[::-1], deterministic=True)[0], actions[::-1])
+    np.testing.assert_array_equal(model.predict(obs[7], deterministic=True)[0], actions[7])
+    noise, selection = model.policy.deterministic_noise(th.as_tensor(obs))
+    assert noise.shape == (200, 1, model.policy.n_diffusion_steps, 2) and selection.shape == (200, 1)
+    first = noise[:, 0, 0].numpy()  # the initial noise of the chain, one row per observation
+    assert abs(first.mean()) < 0.2 and 0.85 < first.std() < 1.15  # N(0, 1) across observations
+    assert len(np.unique(first[:, 0])) == 200 and (selection > 0).all()
+    model.policy.deterministic_seed = 1
+    assert not np.array_equal(model.predict(obs, deterministic=True)[0], actions)
+
+
 def test_argmax_picks_the_best_candidate(data):
     model = DQS(
         "DiffusionPolicy",

@@ -64,7 +64,7 @@ def _plas_actions(model, wrapper, obs: np.ndarray) -> np.ndarray:
 def _inputs(obj, obs: np.ndarray) -> dict[str, np.ndarray]:
     feeds = {"observations": obs.astype(np.float32)}
     if isinstance(obj, DQS):
-        feeds.update(predict_noise(obj, obs.shape[0]))
+        feeds.update(predict_noise(obj, obs))
     return feeds
 
 
@@ -120,10 +120,12 @@ def test_diffusion_samplers(kwargs, fmt, pendulum, tmp_path, request):
         request.getfixturevalue("ort")
     model = DQS("DiffusionPolicy", pendulum.make_env(), dataset=pendulum, device="cpu", seed=0,
                 policy_kwargs=dict(net_arch=contract.SMALL, critic_net_arch=contract.SMALL), **kwargs)
-    noise = predict_noise(model, BATCH)
+    noise = predict_noise(model, pendulum.observations[:BATCH])
     n, t = model.policy.n_action_candidates, model.policy.n_diffusion_steps
     assert noise["noise"].shape == (BATCH, n, t, 1)
     assert ("selection_noise" in noise) == (n > 1 and model.policy.candidate_selection == "softmax")
+    with pytest.raises(ExportError, match="takes the observations"):
+        predict_noise(model, BATCH)  # the old batch-size call: the noise now depends on the observations
     _export_and_compare(model, pendulum.observations[:BATCH], tmp_path, fmt)
 
 
@@ -188,7 +190,7 @@ def test_runner_api_takes_or_draws_the_noise(runs, pendulum, tmp_path, ort):
     obs = pendulum.observations[:BATCH]
     policy = _load_runner().OnnxPolicy(str(export(model, tmp_path / "dqs.onnx")), seed=1)
     assert policy.obs_dim == 3 and set(policy.noise) == {"noise", "selection_noise"}
-    np.testing.assert_allclose(policy.predict(obs, noise=predict_noise(model, BATCH)), model.predict(obs, deterministic=True)[0], atol=ATOL)
+    np.testing.assert_allclose(policy.predict(obs, noise=predict_noise(model, obs)), model.predict(obs, deterministic=True)[0], atol=ATOL)
     drawn = policy.predict(obs)  # noise drawn inside the runner: a sample of the same policy
     assert drawn.shape == (BATCH, 1) and np.all(np.abs(drawn) <= 2.0)
     assert policy.predict(obs[0]).shape == (1,)

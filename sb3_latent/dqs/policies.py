@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import copy
+import hashlib
 import itertools
 import math
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
@@ -104,10 +106,14 @@ class DiffusionPolicy(BasePolicy):
     in one batched chain (initial noise scaled by ``action_noise_scale``), the target critics score
     them by min(Q1', Q2'), and ``candidate_selection`` picks one: ``"softmax"`` draws from
     softmax(min Q / ``selection_temperature``) (both reference codes, temperature 1) and
-    ``"argmax"`` takes the best. ``predict(..., deterministic=True)`` draws the noise and the
-    softmax choice from a generator re-seeded with ``deterministic_seed`` on every call, so the
-    same observations always give the same actions (still a sample of the policy, selected as
-    configured); ``deterministic=False`` uses torch's global RNG.
+    ``"argmax"`` takes the best. ``predict(..., deterministic=True)`` takes each observation's noise
+    (the chain's and the softmax draw's) from a generator seeded with ``deterministic_seed`` and the
+    observation's bytes (:meth:`deterministic_noise`): the same observation always gets the same
+    action, and different observations get independent noise, so the policy is still a sample of
+    pi_theta at every state. (One fixed noise for every state, as re-seeding once per call gives,
+    is a biased policy: with one candidate it pushes every action toward the same point; a
+    Diffusion-BC model scored -0.2 so on the bundled Hopper data, 7.4 with fresh noise.)
+    ``deterministic=False`` uses torch's global RNG.
 
     :param observation_space: Observation space (flat Box).
     :param action_space: Action space (Box).
@@ -127,7 +133,7 @@ class DiffusionPolicy(BasePolicy):
     :param action_noise_scale: Scale of the initial noise when acting (DQS code 0.5, Diffusion-QL 1).
     :param act_with_ema: Act with the EMA denoiser (DQS code) or the online one (Diffusion-QL code;
         its EMA copy only draws the critic target's a').
-    :param deterministic_seed: Seed of the acting noise when ``deterministic=True``.
+    :param deterministic_seed: Seed of the acting noise when ``deterministic=True`` (with each observation's bytes).
     :param critic_lr_schedule: Learning-rate schedule of the critics; default ``lr_schedule``.
     :param optimizer_class: Denoiser optimizer, AdamW as in the DQS code.
     :param optimizer_kwargs: Its kwargs (default weight_decay 0.01).
@@ -197,7 +203,6 @@ class DiffusionPolicy(BasePolicy):
         self.action_noise_scale = action_noise_scale
         self.act_with_ema = act_with_ema
         self.deterministic_seed = deterministic_seed
-        self._generators: dict[th.device, th.Generator] = {}
         self.critic_optimizer_class = critic_optimizer_class
         self.critic_optimizer_kwargs = critic_optimizer_kwargs or {}
         self._build(lr_schedule, critic_lr_schedule or lr_schedule)
@@ -265,12 +270,31 @@ class DiffusionPolicy(BasePolicy):
         self.critic.train(mode)
         self.training = mode
 
-    def _generator(self, device: th.device, deterministic: bool) -> th.Generator | None:
-        if not deterministic:
-            return None
-        if device not in self._generators:
-            self._generators[device] = th.Generator(device=device)
-        return self._generators[device].manual_seed(self.deterministic_seed)
+    def deterministic_noise(self, obs: th.Tensor, n_candidates: int | None = None) -> tuple[th.Tensor, th.Tensor]:
+        """The noise ``predict(obs, deterministic=True)`` acts with: a function of each observation.
+
+        Row b's noise comes from a CPU generator seeded with a hash of ``deterministic_seed`` and
+        observation b's float32 bytes: first the chain's N(0, 1) noise (N, T, action_dim), then
+        the softmax draw's Exp(1) variates (N,). Independent across observations, the same on any
+        device and for any batch the observation comes in.
+
+        :param obs: raw observations (B, ...).
+        :param n_candidates: N; default ``n_action_candidates``.
+        :return: ``(noise (B, N, T, action_dim), selection_noise (B, N))`` float32 on CPU.
+        """
+        n = self.n_action_candidates if n_candidates is None else n_candidates
+        shape = (n, self.diffusion.n_steps, math.prod(self.action_space.shape))
+        rows = obs.detach().float().reshape(obs.shape[0], -1).cpu().numpy()
+        generator, noise, selection = th.Generator(device="cpu"), [], []
+        seed = int(self.deterministic_seed).to_bytes(8, "little", signed=True)
+        for row in rows:
+            key = hashlib.blake2b(seed + row.tobytes(), digest_size=8).digest()
+            generator.manual_seed(int.from_bytes(key, "little") >> 1)  # manual_seed takes < 2**63
+            noise.append(th.randn(shape, generator=generator))
+            selection.append(th.empty(n).exponential_(1, generator=generator))
+        if not noise:
+            return th.empty((0, *shape)), th.empty((0, n))
+        return th.stack(noise), th.stack(selection)
 
     @property
     def acting_denoiser(self) -> NoisePredictor:
@@ -279,16 +303,18 @@ class DiffusionPolicy(BasePolicy):
 
     def _draw_candidates(
         self, obs: th.Tensor, n_candidates: int, deterministic: bool
-    ) -> tuple[th.Tensor, th.Tensor, th.Generator | None]:
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor | None]:
         """Raw observations (B, ...) -> (normalised obs (B, obs_dim), EMA-denoiser samples
-        (B, n_candidates, action_dim) in [-1, 1] from :attr:`acting_denoiser`, the generator drawn from: None
-        for torch's global RNG)."""
+        (B, n_candidates, action_dim) in [-1, 1] from :attr:`acting_denoiser`, the softmax draw's
+        Exp(1) variates (B, n_candidates) when deterministic, else None: torch's global RNG)."""
         s = self.obs_normalizer(obs.float().reshape(obs.shape[0], -1))
-        generator = self._generator(s.device, deterministic)
+        noise = selection_noise = None
+        if deterministic:
+            noise, selection_noise = (x.to(s.device) for x in self.deterministic_noise(obs, n_candidates))
         actions = self.diffusion.sample(
-            self.acting_denoiser, s, n_candidates=n_candidates, noise_scale=self.action_noise_scale, generator=generator
+            self.acting_denoiser, s, n_candidates=n_candidates, noise_scale=self.action_noise_scale, noise=noise
         )
-        return s, actions, generator
+        return s, actions, selection_noise
 
     def sample_candidates(
         self, obs: th.Tensor, n_candidates: int | None = None, deterministic: bool = False
@@ -297,13 +323,25 @@ class DiffusionPolicy(BasePolicy):
         n = self.n_action_candidates if n_candidates is None else n_candidates
         return self._draw_candidates(obs, n, deterministic)[1]
 
+    def predict(
+        self,
+        observation: np.ndarray | dict[str, np.ndarray],
+        state: tuple[np.ndarray, ...] | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
+        """SB3's ``predict``, then clipped to the action space: an action at exactly +-1, unscaled
+        to [low, high] in float32, can land one rounding step outside it."""
+        actions, state = super().predict(observation, state, episode_start, deterministic)
+        return np.clip(actions, self.action_space.low, self.action_space.high), state
+
     def forward(self, obs: th.Tensor, deterministic: bool = False) -> th.Tensor:
         return self._predict(obs, deterministic=deterministic)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
         assert isinstance(observation, th.Tensor)
         n = self.n_action_candidates
-        s, actions, generator = self._draw_candidates(observation, n, deterministic)
+        s, actions, selection_noise = self._draw_candidates(observation, n, deterministic)
         batch = s.shape[0]
         if n == 1:
             return actions[:, 0]
@@ -313,7 +351,10 @@ class DiffusionPolicy(BasePolicy):
             idx = q.argmax(dim=1)
         else:
             probs = F.softmax(q / self.selection_temperature, dim=1)
-            idx = th.multinomial(probs, 1, generator=generator).squeeze(1)
+            if selection_noise is None:
+                idx = th.multinomial(probs, 1).squeeze(1)
+            else:  # one draw from probs with the given Exp(1) variates, as torch.multinomial draws
+                idx = (probs / selection_noise).argmax(dim=1)
         return actions[th.arange(batch, device=s.device), idx]
 
 

@@ -72,26 +72,26 @@ def policy_graph(model_or_agent: Any, env: gym.Env | VecEnv | None = None) -> Po
     return graph
 
 
-def predict_noise(model_or_policy: Any, batch_size: int) -> dict[str, np.ndarray]:
-    """The noise ``predict(obs, deterministic=True)`` of a diffusion model draws for ``batch_size`` observations.
+def predict_noise(model_or_policy: Any, observations: np.ndarray) -> dict[str, np.ndarray]:
+    """The noise ``predict(observations, deterministic=True)`` of a diffusion model acts with.
 
-    ``DiffusionPolicy`` re-seeds a generator with ``deterministic_seed`` on every deterministic call
-    and draws, in order, the initial noise (B * N, A), the noise of each DDPM step from level
-    t = T-1 .. 1 (B * N, A each), then (softmax selection) ``torch.multinomial``'s Exp(1) variates
-    (B, N). This draws the same numbers from a CPU generator (the noise of a model acting on CPU).
+    ``DiffusionPolicy`` draws each observation's noise from a generator seeded with
+    ``deterministic_seed`` and the observation's bytes (:meth:`DiffusionPolicy.deterministic_noise`),
+    so the exported graph fed this noise gives ``predict``'s actions.
 
+    :param observations: raw observations (B, obs_dim), as given to ``predict``.
     :return: ``{"noise": (B, N, T, action_dim)}``, plus ``"selection_noise": (B, N)`` with softmax
         selection and N > 1: float32 arrays, the inputs of :class:`DiffusionGraph` after ``observations``.
     """
     policy = _policy_of(model_or_policy)
     if not isinstance(policy, DiffusionPolicy):
         raise ExportError(f"{type(policy).__name__} draws no noise: only the diffusion policies take noise inputs")
-    n, t_steps = policy.n_action_candidates, policy.diffusion.n_steps
-    action_dim = int(np.prod(policy.action_space.shape))
-    rows = batch_size * n
-    generator = th.Generator(device="cpu").manual_seed(policy.deterministic_seed)
-    draws = [th.randn((rows, action_dim), generator=generator) for _ in range(t_steps)]
-    noise = {"noise": th.stack(draws, dim=1).reshape(batch_size, n, t_steps, action_dim).numpy()}
-    if policy.candidate_selection == "softmax" and n > 1:
-        noise["selection_noise"] = th.empty((batch_size, n)).exponential_(1, generator=generator).numpy()
-    return noise
+    if isinstance(observations, (int, np.integer)):
+        raise ExportError("predict_noise takes the observations (B, obs_dim), not a batch size: the noise depends on them")
+    obs = np.asarray(observations)
+    obs = obs.reshape(1, -1) if obs.ndim == 1 else obs.reshape(obs.shape[0], -1)
+    noise, selection = policy.deterministic_noise(th.as_tensor(obs))
+    out = {"noise": noise.numpy()}
+    if policy.candidate_selection == "softmax" and policy.n_action_candidates > 1:
+        out["selection_noise"] = selection.numpy()
+    return out

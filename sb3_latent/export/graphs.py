@@ -217,7 +217,7 @@ class DiffusionGraph(PolicyGraph):
       ``torch.multinomial`` draws one sample (the Gumbel-max trick; ``-log(U)`` for U ~ U(0, 1)).
 
     Output ``actions`` (B, action_dim) in env units. The acting denoiser (EMA or online) samples, the target critics
-    score by min(Q1', Q2'), as ``DiffusionPolicy._predict``; :func:`~sb3_latent.export.noise.predict_noise`
+    score by min(Q1', Q2'), as ``DiffusionPolicy._predict``; :func:`~sb3_latent.export.build.predict_noise`
     gives the noise ``predict(obs, deterministic=True)`` uses.
     """
 

@@ -219,19 +219,21 @@ class GaussianDiffusion(nn.Module):
         t: int,
         s: th.Tensor,
         generator: th.Generator | None = None,
+        z: th.Tensor | None = None,
     ) -> th.Tensor:
         """One DDPM step from level t to level t - 1 (the clean action when t = 0).
 
         ``x0 = clip((x_t - sigma_t eps_theta(x_t, t, s)) / alpha_t, -1, 1)``,
         ``x_{t-1} = c_x0[t] x0 + c_xt[t] x_t + std[t] z``, z ~ N(0, I) (no noise at t = 0).
-        ``generator``: draw z from it instead of the global RNG.
+        ``z``: this noise (shaped like x_t) instead of a draw; ``generator``: draw z from it
+        instead of the global RNG.
         """
         eps = eps_model(x_t, t, s)
         x0 = ((x_t - self._sigma[t] * eps) / self._alpha[t]).clamp(-1.0, 1.0)
         mean = self._c_x0[t] * x0 + self._c_xt[t] * x_t
         if t == 0:
             return mean
-        return mean + self._std[t] * _randn(x_t.shape, x_t, generator)
+        return mean + self._std[t] * (_randn(x_t.shape, x_t, generator) if z is None else z)
 
     def denoise_from(
         self,
@@ -241,18 +243,21 @@ class GaussianDiffusion(nn.Module):
         s: th.Tensor,
         generator: th.Generator | None = None,
         stop_at_level0: bool = False,
+        step_noise: th.Tensor | None = None,
     ) -> th.Tensor:
         """The partial chain: x_n at level n, denoised n -> n-1 -> ... -> 0 -> clean (n + 1 calls).
 
         ``stop_at_level0``: end on the level-0 sample instead (n calls, n >= 1), for schedules whose
         level 0 is the data up to ``sigma_0`` (:attr:`level0_is_clean`): the 0 -> clean step then
-        moves x by ``sigma_0 * eps_theta`` only.
+        moves x by ``sigma_0 * eps_theta`` only. ``step_noise`` (rows, n, action_dim): the steps'
+        noise instead of draws, ``step_noise[:, n - t]`` for the step from level t (t = n .. 1).
         """
         if stop_at_level0 and n < 1:
             raise ValueError("stop_at_level0 needs n >= 1: from level 0 there would be no step left")
         x = x_n
         for t in range(n, 0 if stop_at_level0 else -1, -1):
-            x = self.p_step(eps_model, x, t, s, generator)
+            z = step_noise[:, n - t] if step_noise is not None and t > 0 else None
+            x = self.p_step(eps_model, x, t, s, generator, z)
         return x.clamp(-1.0, 1.0)
 
     @property
@@ -271,6 +276,7 @@ class GaussianDiffusion(nn.Module):
         n_candidates: int | None = None,
         noise_scale: float = 1.0,
         generator: th.Generator | None = None,
+        noise: th.Tensor | None = None,
     ) -> th.Tensor:
         """The full chain from noise: ``x_{T-1} = noise_scale * N(0, I)``, then T DDPM steps.
 
@@ -279,12 +285,19 @@ class GaussianDiffusion(nn.Module):
             per observation in one batched chain over B * N rows, (B, N, action_dim).
         :param noise_scale: scale of the initial noise (DQS acts with 0.5; training uses 1).
         :param generator: draw all noise from it instead of the global RNG.
+        :param noise: all the chain's noise instead of draws, (B, N, T, action_dim) (N = 1 without
+            ``n_candidates``): ``noise[:, :, 0]`` the initial noise, ``noise[:, :, T - t]`` the step's from level t.
         """
         batch = s.shape[0]
         if n_candidates is not None:
             s = s.repeat_interleave(n_candidates, dim=0)
-        x = noise_scale * _randn((s.shape[0], eps_model.action_dim), s, generator)
-        x = self.denoise_from(eps_model, x, self.n_steps - 1, s, generator)
+        rows, action_dim = s.shape[0], eps_model.action_dim
+        if noise is None:
+            x, step_noise = _randn((rows, action_dim), s, generator), None
+        else:
+            noise = noise.reshape(rows, self.n_steps, action_dim)  # rows b * N + k: repeat_interleave's order
+            x, step_noise = noise[:, 0], noise[:, 1:]
+        x = self.denoise_from(eps_model, noise_scale * x, self.n_steps - 1, s, generator, step_noise=step_noise)
         return x if n_candidates is None else x.view(batch, n_candidates, -1)
 
 
