@@ -77,6 +77,7 @@ def evaluate_candidates(
     """
     import torch as th
 
+    from sb3_latent.dqs.policies import DETERMINISTIC_NOISE
     from sb3_latent.evaluation import evaluate  # looked up per call: tests replace it
     from sb3_latent.zoo.runs import load_run
 
@@ -98,7 +99,7 @@ def evaluate_candidates(
     records = []
     for n in map(int, Ns):
         key = {"N": n, "n_episodes": n_episodes, "device": str(model.device), "eval_seed": seed,
-               "selection": model.policy.candidate_selection}  # fmt: skip
+               "selection": model.policy.candidate_selection, "deterministic_noise": DETERMINISTIC_NOISE}  # fmt: skip
         hit = next((r for r in saved if all(r.get(k) == v for k, v in key.items())), None)
         if hit is not None:
             records.append(hit)

@@ -21,6 +21,9 @@ from sb3_latent.data import ObsNormalizer
 from sb3_latent.models.diffusion import GaussianDiffusion, NoisePredictor
 
 CANDIDATE_SELECTIONS = ("softmax", "argmax")
+#: What ``predict(deterministic=True)``'s noise is a function of (each observation, since 2026-12-17;
+#: before, one noise for every state). Caches of deterministic evaluations key on it.
+DETERMINISTIC_NOISE = "per_observation"
 
 
 class TwinCritic(nn.Module):
