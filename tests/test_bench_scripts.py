@@ -178,3 +178,37 @@ def test_d3rlpy_bench_metrics_by_hand():
     assert bench.regret(np.array([0.0, 9.0, 1.0]), scores) == 0.0
     assert bench.pearson(np.array([1.0, 2.0, 3.0]), np.array([2.0, 4.0, 6.0])) == pytest.approx(1.0)
     assert math.isnan(bench.pearson(np.array([1.0, 1.0, 1.0]), np.array([1.0, 2.0, 3.0])))
+
+
+# --------------------------------------------------------------------------- merge_grid_tables.py
+def _row(dataset: str, algo: str, seeds: int, final: float) -> dict:
+    nan = float("nan")
+    return {"dataset": dataset, "algo": algo, "seeds": seeds, "failed": 0, "missing": 3 - seeds,
+            "final_score_mean": final, "final_score_std": 0.5, "best_score_mean": final + 1, "best_score_std": 0.0,
+            "final_return_mean": 10 * final, "final_return_std": 1.0, "gradient_steps_per_s": 18.0,
+            "wall_s": nan if seeds == 0 else 1800.0, "peak_memory_mb": 600.0}  # fmt: skip
+
+
+def test_merge_grid_tables_replaces_finished_rows_keeps_the_rest_and_appends_new(tmp_path):
+    from sb3_latent.benchmark.report import to_csv
+
+    merge = _script("merge_grid_tables")
+    base, later = tmp_path / "base", tmp_path / "later"
+    base.mkdir(), later.mkdir()
+    to_csv([_row("d1", "plas", 3, 8.2), _row("d1", "dqs", 0, float("nan")), _row("d2", "dqs", 1, 26.4)], base / "table.csv")
+    # later: d1/dqs finished (replaces), d2/dqs not run (the base's finished row stays), d3/dqs new (appended)
+    to_csv([_row("d1", "dqs", 1, 10.8), _row("d2", "dqs", 0, float("nan")), _row("d3", "dqs", 1, 59.5)], later / "table.csv")
+    rows = merge.main([str(base), str(later)])
+    assert [(r["dataset"], r["algo"], r["seeds"], r["final_score_mean"]) for r in rows] == [
+        ("d1", "plas", 3, 8.2), ("d1", "dqs", 1, 10.8), ("d2", "dqs", 1, 26.4), ("d3", "dqs", 1, 59.5)]  # fmt: skip
+    assert merge.read_rows(base / "table.csv") == rows  # the CSV round-trips
+    md = (base / "table.md").read_text().splitlines()
+    assert md[3] == "| d1 | dqs | 10.8 ± 0.5 | 11.8 ± 0.0 | 108 ± 1 | 18.0 | 1800 | 600 | 1 (2 not run yet) |"
+    assert len(md) == 2 + 4
+
+
+def test_merge_grid_tables_without_a_table_exits_2(tmp_path):
+    proc = subprocess.run([sys.executable, str(BENCHMARKS / "merge_grid_tables.py"), str(tmp_path), str(tmp_path)],
+                          capture_output=True, text=True)  # fmt: skip
+    assert proc.returncode == 2
+    assert "does not exist: pass a folder written by `sb3-latent benchmark`" in proc.stderr
