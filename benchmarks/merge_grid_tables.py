@@ -49,7 +49,9 @@ def merge_rows(base: Sequence[dict[str, Any]], later: Sequence[dict[str, Any]]) 
 
 def main(argv: Sequence[str] | None = None) -> list[dict[str, Any]]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("base", type=Path, help="the committed report folder (its table.csv and table.md are rewritten)")
+    parser.add_argument(
+        "base", type=Path, help="the committed report folder (its table.csv and table.md are rewritten)"
+    )
     parser.add_argument("later", type=Path, help="a later report folder with the rows that replace the base's")
     args = parser.parse_args(argv)
     for folder in (args.base, args.later):
