@@ -95,21 +95,24 @@ def describe(dataset_id: str, policies: list) -> None:
             print(f"  {Path(policy.name).name} ({policy.n_steps} steps): {len(mine)} episodes, mean {mine.mean():.1f}")
 
 
-def make_bench_datasets(workdir: Path) -> None:
-    """``--suite bench``: ``bench/hopper/medium-v0`` and ``bench/halfcheetah/mixed-v0``."""
+def make_bench_datasets(workdir: Path, hopper: bool = True) -> None:
+    """``--suite bench``: ``bench/hopper/medium-v0`` and ``bench/halfcheetah/mixed-v0``; ``--suite halfcheetah``
+    (``hopper=False``): the HalfCheetah one alone, the one the suite grid uses."""
     from sb3_latent.collect import BehaviourPolicy, collect
 
     hopper_ckpt, cheetah_ckpt = workdir / "hopper_sac", workdir / "halfcheetah_sac"
-    train_sac("Hopper-v5", hopper_ckpt, "sac_hopper", 60_000)
+    if hopper:
+        train_sac("Hopper-v5", hopper_ckpt, "sac_hopper", 60_000)
     train_sac("HalfCheetah-v5", cheetah_ckpt, "sac_halfcheetah", 40_000)
 
     sac = lambda d, p, s, n, **kw: BehaviourPolicy.sb3(d / f"{p}_{s}_steps.zip", n, algo="sac", **kw)  # noqa: E731
-    hopper = [
-        sac(hopper_ckpt, "sac_hopper", 60_000, 30_000, noise_std=0.1),
-        sac(hopper_ckpt, "sac_hopper", 60_000, 20_000, deterministic=False),
-    ]
-    collect("Hopper-v5", "bench/hopper/medium-v0", hopper, seed=1, ref_max_score=D4RL_REF_MAX["Hopper-v5"],
-            author="sb3-latent", overwrite=True)  # fmt: skip
+    if hopper:
+        hopper_policies = [
+            sac(hopper_ckpt, "sac_hopper", 60_000, 30_000, noise_std=0.1),
+            sac(hopper_ckpt, "sac_hopper", 60_000, 20_000, deterministic=False),
+        ]
+        collect("Hopper-v5", "bench/hopper/medium-v0", hopper_policies, seed=1,
+                ref_max_score=D4RL_REF_MAX["Hopper-v5"], author="sb3-latent", overwrite=True)  # fmt: skip
     cheetah = [
         BehaviourPolicy.random(5_000),
         sac(cheetah_ckpt, "sac_halfcheetah", 10_000, 8_000, deterministic=False),
@@ -119,7 +122,8 @@ def make_bench_datasets(workdir: Path) -> None:
     ]
     collect("HalfCheetah-v5", "bench/halfcheetah/mixed-v0", cheetah, seed=2,
             ref_max_score=D4RL_REF_MAX["HalfCheetah-v5"], author="sb3-latent", overwrite=True)  # fmt: skip
-    describe("bench/hopper/medium-v0", hopper)
+    if hopper:
+        describe("bench/hopper/medium-v0", hopper_policies)
     describe("bench/halfcheetah/mixed-v0", cheetah)
 
 
@@ -633,9 +637,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument(
         "--suite",
-        choices=("bench", "walker2d"),
+        choices=("bench", "halfcheetah", "walker2d"),
         default="bench",
-        help="bench: the two extra datasets (default); walker2d: the D4RL-style Walker2d suite",
+        help="bench: the two extra datasets (default); halfcheetah: its HalfCheetah one alone; walker2d: the "
+        "D4RL-style Walker2d suite",
     )
     parser.add_argument(
         "--workdir",
@@ -681,8 +686,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any] | None:
     args = parse_args(argv)
     os.environ["MINARI_DATASETS_PATH"] = str(args.workdir / "minari")
-    if args.suite == "bench":
-        make_bench_datasets(args.workdir)
+    if args.suite in ("bench", "halfcheetah"):
+        make_bench_datasets(args.workdir, hopper=args.suite == "bench")
         print(f"export MINARI_DATASETS_PATH={args.workdir / 'minari'}")
         return None
     cfg = SuiteConfig(

@@ -16,6 +16,7 @@ from sb3_latent.analysis.cli import add_parser as add_analyze_parser
 from sb3_latent.benchmark.cli import add_parser as add_benchmark_parser
 from sb3_latent.cli_utils import HelpFormatter
 from sb3_latent.collect_cli import add_parser as add_collect_parser
+from sb3_latent.datasets_cli import add_parser as add_datasets_parser
 from sb3_latent.export.cli import add_parser as add_export_parser
 from sb3_latent.finetune.cli import add_parser as add_finetune_parser
 from sb3_latent.import_cli import add_parser as add_import_parser
@@ -25,6 +26,7 @@ from sb3_latent.zoo.cli import add_parsers as add_zoo_parsers
 COMMAND_PARSERS: tuple[Callable[[argparse._SubParsersAction], None], ...] = (
     add_collect_parser,  # collect
     add_import_parser,  # import
+    add_datasets_parser,  # datasets
     add_zoo_parsers,  # train, enjoy, plot
     add_finetune_parser,  # finetune
     add_benchmark_parser,  # benchmark

@@ -3,8 +3,6 @@ improvement; the suite table and ``sb3-latent benchmark --report-only``."""
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 from scipy import stats
@@ -99,23 +97,48 @@ def test_suite_table_has_per_dataset_scores_aggregates_and_improvement_over_the_
     assert iqm_row.startswith("| td3bc | 6 | 6.0 [")  # IQM of 0,1,2,10,11,12: the middle 1,2,10,11
 
 
-def test_report_only_tables_the_finished_cells_and_counts_the_rest(tmp_path, capsys):
+def _record(out, pendulum_id, seed=0, score=12.5, **changes):
+    """A committed record of a bc cell on the Pendulum test dataset, as the grid writes one."""
+    from sb3_latent.benchmark.grid import AlgoSpec, Cell
+    from sb3_latent.benchmark.records import cell_config, write_record
+    from sb3_latent.data import load
+    from sb3_latent.data.suites import dataset_sha256
+
+    cell = Cell(AlgoSpec("bc", "bc"), pendulum_id, seed)
+    summary = {"seed": seed, "n_timesteps": 100, "dataset": pendulum_id, "final_normalized_score": score,
+               "best_normalized_score": 20.0, "final_return": 1.0, "wall_s": 1.0,
+               "dataset_sha256": dataset_sha256(load(pendulum_id)), **changes}  # fmt: skip
+    return write_record(out, cell, out / "no-run-folder", summary, cell_config(cell, 100))
+
+
+def test_report_only_tables_the_committed_records_and_counts_the_rest(pendulum_id, tmp_path, capsys):
     from sb3_latent.cli import main
 
-    run = tmp_path / "logs" / "bc" / "ds-a-v0_1"
-    run.mkdir(parents=True)
-    (run / "summary.json").write_text(json.dumps(
-        {"seed": 0, "n_timesteps": 100, "dataset": "ds/a-v0", "final_normalized_score": 12.5,
-         "best_normalized_score": 20.0, "final_return": 1.0, "wall_s": 1.0}))  # fmt: skip
     out = tmp_path / "out"
-    code = main(["benchmark", "--algos", "bc", "--datasets", "ds/a-v0", "--seeds", "0", "1", "--n-timesteps", "100",
-                 "-f", str(tmp_path / "logs"), "--out", str(out), "--report-only"])  # fmt: skip
-    assert code == 0
+    _record(out, pendulum_id)
+    grid = ["benchmark", "--algos", "bc", "--datasets", pendulum_id, "--seeds", "0", "1", "--n-timesteps", "100",
+            "-f", str(tmp_path / "logs"), "--out", str(out), "--report-only"]  # fmt: skip
+    assert main(grid) == 0
     table = (out / "table.md").read_text()
-    assert "| ds/a-v0 | bc | 12.5 ± 0.0 | 20.0 ± 0.0 |" in table and "1 (1 not run yet)" in table
+    assert f"| {pendulum_id} | bc | 12.5 ± 0.0 | 20.0 ± 0.0 |" in table and "1 (1 not run yet)" in table
     assert "| bc | 12.5 ± 0.0 (1 of 2 seeds) |" in (out / "suite.md").read_text()
     assert (out / "aggregates.png").stat().st_size > 0
-    assert not (tmp_path / "logs" / "benchmark_logs").exists()  # nothing ran
-    code = main(["benchmark", "--algos", "bc", "--datasets", "ds/a-v0", "--n-timesteps", "100", "--finetune", "10",
-                 "-f", str(tmp_path / "logs"), "--out", str(out), "--report-only"])  # fmt: skip
+    assert not (tmp_path / "logs").exists()  # nothing ran
+    # another budget is another cell: its config hash differs, so the record does not count
+    assert main([*grid[:-6], "200", *grid[-5:]]) == 0 and "0 (2 not run yet)" in (out / "table.md").read_text()
+    code = main([*grid, "--finetune", "10"])
     assert code == 2 and "--report-only reads offline grids" in capsys.readouterr().err
+
+
+def test_a_record_made_on_other_data_is_an_error_naming_both_hashes(pendulum_id, tmp_path, capsys):
+    from sb3_latent.cli import main
+    from sb3_latent.data import load
+    from sb3_latent.data.suites import dataset_sha256
+
+    out = tmp_path / "out"
+    _record(out, pendulum_id, seed=1, dataset_sha256="0" * 64)
+    code = main(["benchmark", "--algos", "bc", "--datasets", pendulum_id, "--seeds", "0", "1", "--n-timesteps", "100",
+                 "--out", str(out), "--report-only"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and "0" * 64 in err and dataset_sha256(load(pendulum_id)) in err and len(err.splitlines()) == 1
+    assert not (out / "table.md").exists()  # never mixed into a table

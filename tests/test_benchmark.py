@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from sb3_latent.benchmark import AlgoSpec, Cell, CellResult, aggregate, find_done, to_markdown, write_report
+from sb3_latent.data import load
 
 
 def _result(algo, seed, final, best, run_dir=None, status="done"):
@@ -71,11 +72,15 @@ def test_a_variants_list_value_keeps_its_commas():
 
 def test_grid_on_local_ray_isolates_a_failing_cell_and_skips_finished_ones(pendulum_id, tmp_path):
     pytest.importorskip("ray", reason="needs the distributed extra: pip install 'sb3-latent[distributed]'")
+    import shutil
+
     from sb3_latent.benchmark import run_grid
+    from sb3_latent.benchmark.records import RECORD_FILES, record_dir
+    from sb3_latent.data.suites import dataset_sha256
 
     algos = ["bc", "broken=bc:no_such_hyperparameter=1"]
     common = dict(n_timesteps=20, log_dir=tmp_path / "logs", extra_args=["--eval-freq", "10", "--eval-episodes", "1"],
-                  num_cpus=2)
+                  num_cpus=2, records=tmp_path / "out")
     results = run_grid(algos, [pendulum_id], [0, 1], **common)
     status = {(r.cell.algo, r.cell.seed): r.status for r in results}
     assert status == {("bc", 0): "done", ("bc", 1): "done", ("broken", 0): "failed", ("broken", 1): "failed"}
@@ -83,8 +88,15 @@ def test_grid_on_local_ray_isolates_a_failing_cell_and_skips_finished_ones(pendu
     assert "no_such_hyperparameter" in open(failed.log_path).read()
     done = next(r for r in results if r.status == "done")
     assert done.summary["n_timesteps"] == 20 and done.summary["peak_memory_mb"] > 0
+    record = record_dir(tmp_path / "out", done.cell)
+    assert sorted(p.name for p in record.iterdir()) == sorted(RECORD_FILES)  # small files only, no model
+    kept = json.loads((record / "summary.json").read_text())
+    assert kept["dataset_sha256"] == dataset_sha256(load(pendulum_id)) and len(kept["config_sha256"]) == 64
+    assert not (record_dir(tmp_path / "out", failed.cell)).exists()
+    shutil.rmtree(tmp_path / "logs")  # another machine: only the committed records are left
     rerun = run_grid(["bc"], [pendulum_id], [0, 1], **common)
-    assert [r.status for r in rerun] == ["skipped", "skipped"]
+    assert [r.status for r in rerun] == ["skipped", "skipped"] and not (tmp_path / "logs").exists()
+    assert rerun[done.cell.seed].summary["final_return"] == done.summary["final_return"]
     files = write_report(results, tmp_path / "out")
     assert "| bc | " in files["table_md"].read_text() and files["failures"].exists()
 

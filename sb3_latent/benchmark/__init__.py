@@ -2,8 +2,12 @@
 
 Each cell is an ordinary ``sb3-latent train`` run in its own process (so a crash, a NaN or an
 out-of-memory kill stays in its cell) with the usual run folder. Ray schedules the cells: locally
-with the machine's cores by default, on a cluster when given an address. A cell whose
-``summary.json`` already exists is skipped, so an interrupted grid resumes where it stopped.
+with the machine's cores by default, on a cluster when given an address. Every finished cell of an
+offline grid leaves a small record under ``OUT/cells/ALGO/DATASET/SEED/`` (summary, evaluations,
+progress, config; no models) with the dataset's and the cell's config hash; a cell whose record
+matches both is not run again, so a grid goes on where the last machine stopped once its records are
+committed, and ``--report-only`` builds the tables from the records alone. A record made on other
+data is an error that names both hashes.
 
     sb3-latent benchmark --algos plas bc td3 --datasets sb3-latent/hopper/mixed-v0 --seeds 0 1 2 \\
         --n-timesteps 20000 -f logs/bench --out benchmarks/results/grid
@@ -24,6 +28,7 @@ from __future__ import annotations
 from sb3_latent._lazy import lazy_getattr
 
 # - :mod:`~sb3_latent.benchmark.grid`: the cells and running them on Ray;
+# - :mod:`~sb3_latent.benchmark.records`: the committed record of each finished cell, and its hashes;
 # - :mod:`~sb3_latent.benchmark.report`: tables, CSV and plots of the results;
 # - :mod:`~sb3_latent.benchmark.aggregates`: IQM, bootstrap CIs, probability of improvement (rliable style);
 # - :mod:`~sb3_latent.benchmark.cli`: ``sb3-latent benchmark`` and the flags every grid command shares.

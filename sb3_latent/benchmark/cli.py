@@ -45,7 +45,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )  # fmt: skip
     p.add_argument(
         "--report-only", action="store_true",
-        help="run nothing: write the tables from the cells already finished under -f (the rest are counted as not run)",
+        help="run nothing: write the tables from the cell records under --out (OUT/cells/ALGO/DATASET/SEED, each "
+        "matching the dataset's and the cell's hash; the rest are counted as not run)",
     )  # fmt: skip
     p.add_argument(
         "--baseline", default="td3bc", metavar="LABEL",
@@ -137,6 +138,7 @@ def finetune_plan(args: argparse.Namespace, specs: Sequence[Any]) -> Any:
 def _run_benchmark(args: argparse.Namespace) -> int:
     """Run ``sb3-latent benchmark``: the grid, then its report; exit code 1 when a cell failed, 2 on bad input."""
     from sb3_latent.benchmark.grid import AlgoSpec, collect_results, run_grid
+    from sb3_latent.benchmark.records import RecordMismatch
     from sb3_latent.benchmark.report import write_report
     from sb3_latent.finetune.settings import FinetuneError
     from sb3_latent.zoo.config import ConfigError
@@ -150,11 +152,14 @@ def _run_benchmark(args: argparse.Namespace) -> int:
     except (ValueError, ConfigError, FinetuneError) as exc:
         return print_error("benchmark", exc)
     t0 = time.perf_counter()
-    if args.report_only:
-        results = collect_results(specs, args.datasets, args.seeds, args.n_timesteps, args.log_folder)
-    else:
-        results = run_grid(specs, args.datasets, args.seeds, args.n_timesteps, args.log_folder, extra,
-                           finetune=finetune, **ray_kwargs)  # fmt: skip
+    try:
+        if args.report_only:
+            results = collect_results(specs, args.datasets, args.seeds, args.n_timesteps, args.out, extra)
+        else:
+            results = run_grid(specs, args.datasets, args.seeds, args.n_timesteps, args.log_folder, extra,
+                               finetune=finetune, records=args.out, **ray_kwargs)  # fmt: skip
+    except RecordMismatch as exc:
+        return print_error("benchmark", exc)
     files = write_report(results, args.out, baseline=args.baseline)
     kind = "fine-tune grid" if finetune is not None else "grid"
     return print_outcome(results, files, "table_md", f"{kind} of {len(results)} cells", t0)

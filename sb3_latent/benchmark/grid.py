@@ -158,10 +158,13 @@ def _summaries(root: Path, dataset: str) -> list[tuple[Path, dict[str, Any]]]:
     return found
 
 
-def find_done(log_dir: Path, cell: Cell, n_timesteps: int) -> Path | None:
-    """The run folder of a finished train run of ``cell`` with ``n_timesteps`` (its summary.json exists)."""
+def find_done(log_dir: Path, cell: Cell, n_timesteps: int, dataset_sha256: str | None = None) -> Path | None:
+    """The run folder of a finished train run of ``cell`` with ``n_timesteps`` (its summary.json exists), and,
+    given ``dataset_sha256``, made on that data."""
     for run, summary in _summaries(cell.spec.log_root(log_dir) / folder_name(cell.spec.algo), cell.dataset):
-        if summary.get("seed") == cell.seed and summary.get("n_timesteps") == n_timesteps and summary.get("dataset") == cell.dataset:
+        same = summary.get("seed") == cell.seed and summary.get("n_timesteps") == n_timesteps
+        same = same and summary.get("dataset") == cell.dataset
+        if same and (dataset_sha256 is None or summary.get("dataset_sha256") == dataset_sha256):
             return run
     return None
 
@@ -196,16 +199,18 @@ def run_cell(
     extra_args: Sequence[str] = (),
     threads: int = 1,
     finetune: FinetunePlan | None = None,
+    dataset_sha256: str | None = None,
 ) -> CellResult:
     """Train one cell with ``sb3-latent train`` in a child process (then, with ``finetune``, fine-tune it); never raises.
 
     :param n_timesteps: offline gradient steps (a variant's ``n_timesteps`` key overrides it).
     :param finetune: fine-tune the trained run with ``sb3-latent finetune`` in a second child process.
+    :param dataset_sha256: reuse only a finished run made on the data of this hash.
     """
     log = Path(log_dir)
     steps = cell.spec.n_timesteps(n_timesteps)
     online = finetune is not None
-    trained = find_done(log, cell, steps)
+    trained = find_done(log, cell, steps, dataset_sha256)
     if trained is not None and not online:
         return CellResult(cell, "skipped", str(trained), json.loads((trained / "summary.json").read_text()))
     logs = log / "benchmark_logs"
@@ -225,7 +230,7 @@ def run_cell(
         ]
         cmd += _hyperparams(cmd, cell.spec.train_hyperparams())
         returncode = _run_logged(cmd, log_path, env, append=False)
-        trained, ran = find_done(log, cell, steps), True
+        trained, ran = find_done(log, cell, steps, dataset_sha256), True
         if returncode != 0 or trained is None:
             return _failed(cell, log_path, returncode, online)
     assert trained is not None
@@ -277,6 +282,7 @@ def run_grid(
     cpus_per_run: int = 1,
     gpus_per_run: float = 0.0,
     finetune: FinetunePlan | None = None,
+    records: str | Path | None = None,
 ) -> list[CellResult]:
     """Run every (algo, dataset, seed) cell as a Ray task; returns one :class:`CellResult` per cell.
 
@@ -286,31 +292,81 @@ def run_grid(
     :param cpus_per_run: CPUs each run asks Ray for (and torch threads it uses).
     :param gpus_per_run: GPUs each run asks Ray for (e.g. 1, or 0.5 to share a GPU between two runs).
     :param finetune: make it a fine-tune grid: each cell trains offline, then fine-tunes online.
+    :param records: an offline grid's record folder (:mod:`sb3_latent.benchmark.records`): a cell with a
+        matching record is not run, each finished cell's record is written as it finishes.
+    :raises RecordMismatch: a record made on other data (before any cell runs).
     """
     import ray
 
     specs = [a if isinstance(a, AlgoSpec) else AlgoSpec.parse(a) for a in algos]
     cells = [Cell(a, d, s) for d in datasets for a in specs for s in seeds]
+    book = None if records is None or finetune is not None else RecordBook(records, datasets, n_timesteps, extra_args)
+    results: dict[Cell, CellResult] = {} if book is None else book.finished(cells)
+    todo = [c for c in cells if c not in results]
     address = address or os.environ.get("RAY_ADDRESS")
-    started_here = not ray.is_initialized()
+    started_here = not ray.is_initialized() and bool(todo)
     if started_here:
         if address:
             ray.init(address=address, log_to_driver=False)
         else:
             ray.init(num_cpus=num_cpus or os.cpu_count(), include_dashboard=False, log_to_driver=False)
-    remote = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=0)(run_cell)
-    refs = {remote.remote(c, str(log_dir), n_timesteps, tuple(extra_args), cpus_per_run, finetune): c for c in cells}
-    results = []
     try:
-        for ref, cell in refs.items():
-            try:
-                results.append(ray.get(ref))
-            except Exception as exc:  # noqa: BLE001 - a task lost by Ray is one failed cell
-                results.append(CellResult(cell, "failed", error=f"ray task failed: {exc}", online=finetune is not None))
+        if todo:
+            remote = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=0)(run_cell)
+            refs = {remote.remote(c, str(log_dir), n_timesteps, tuple(extra_args), cpus_per_run, finetune,
+                                  None if book is None else book.hashes[c.dataset]): c for c in todo}  # fmt: skip
+            pending = list(refs)
+            while pending:  # each cell as it finishes, so its record is written before the grid ends
+                ready, pending = ray.wait(pending, num_returns=1)
+                cell = refs[ready[0]]
+                try:
+                    result = ray.get(ready[0])
+                except Exception as exc:  # noqa: BLE001 - a task lost by Ray is one failed cell
+                    result = CellResult(cell, "failed", error=f"ray task failed: {exc}", online=finetune is not None)
+                if book is not None and result.status in ("done", "skipped") and result.run_dir:
+                    book.write(result)
+                results[cell] = result
     finally:
         if started_here:
             ray.shutdown()
-    return results
+    return [results[c] for c in cells]
+
+
+class RecordBook:
+    """An offline grid's committed records (:mod:`sb3_latent.benchmark.records`) against its datasets now."""
+
+    def __init__(self, out_dir: str | Path, datasets: Sequence[str], n_timesteps: int, extra_args: Sequence[str] = ()):
+        from sb3_latent.data import load
+        from sb3_latent.data.suites import dataset_sha256
+
+        self.out_dir, self.n_timesteps, self.extra_args = Path(out_dir), n_timesteps, tuple(extra_args)
+        self.hashes = {d: dataset_sha256(load(d)) for d in dict.fromkeys(datasets)}
+
+    def config(self, cell: Cell) -> dict[str, Any]:
+        from sb3_latent.benchmark.records import cell_config
+
+        return cell_config(cell, self.n_timesteps, self.extra_args)
+
+    def finished(self, cells: Sequence[Cell]) -> dict[Cell, CellResult]:
+        """The cells whose record matches both hashes, as ``skipped`` results read from their records.
+
+        :raises RecordMismatch: a record made on other data.
+        """
+        from sb3_latent.benchmark.records import config_sha256, read_record, record_dir
+
+        found = {}
+        for cell in cells:
+            summary = read_record(self.out_dir, cell, self.hashes[cell.dataset], config_sha256(self.config(cell)))
+            if summary is not None:
+                found[cell] = CellResult(cell, "skipped", str(record_dir(self.out_dir, cell)), summary)
+        return found
+
+    def write(self, result: CellResult) -> None:
+        """Write a finished cell's record (its run folder's summary must carry the grid's dataset hash)."""
+        from sb3_latent.benchmark.records import write_record
+
+        if result.summary.get("dataset_sha256") == self.hashes[result.cell.dataset]:
+            write_record(self.out_dir, result.cell, str(result.run_dir), result.summary, self.config(result.cell))
 
 
 def collect_results(
@@ -318,16 +374,15 @@ def collect_results(
     datasets: Sequence[str],
     seeds: Sequence[int],
     n_timesteps: int,
-    log_dir: str | Path,
+    records: str | Path,
+    extra_args: Sequence[str] = (),
 ) -> list[CellResult]:
-    """The grid's cells as :func:`run_grid` would return them, without running any: finished ones
-    ``"skipped"`` with their summary, the rest ``"missing"`` (``sb3-latent benchmark --report-only``)."""
+    """The grid's cells from its committed records alone (``sb3-latent benchmark --report-only``): cells with a
+    matching record ``"skipped"`` with its summary, the rest ``"missing"``.
+
+    :raises RecordMismatch: a record made on other data.
+    """
     specs = [a if isinstance(a, AlgoSpec) else AlgoSpec.parse(a) for a in algos]
-    results = []
-    for cell in (Cell(a, d, s) for d in datasets for a in specs for s in seeds):
-        run = find_done(Path(log_dir), cell, cell.spec.n_timesteps(n_timesteps))
-        if run is None:
-            results.append(CellResult(cell, "missing"))
-        else:
-            results.append(CellResult(cell, "skipped", str(run), json.loads((run / "summary.json").read_text())))
-    return results
+    cells = [Cell(a, d, s) for d in datasets for a in specs for s in seeds]
+    found = RecordBook(records, datasets, n_timesteps, extra_args).finished(cells)
+    return [found.get(c, CellResult(c, "missing")) for c in cells]

@@ -32,6 +32,7 @@ import numpy as np
 
 from sb3_latent.atomic import atomic_path, atomic_write_text
 from sb3_latent.data import load
+from sb3_latent.data.suites import dataset_sha256
 from sb3_latent.evaluation import OfflineEvalCallback, vec_env
 from sb3_latent.peers import folder_name
 from sb3_latent.peers.d3rlpy_data import TransitionTable, import_d3rlpy, to_mdp_dataset
@@ -227,6 +228,7 @@ def train_d3rlpy(
         "peer": {"library": "d3rlpy", "algo": PEERS[name].config_class.removesuffix("Config"),
                  "settings": settings.sources},  # fmt: skip
         "versions": {"d3rlpy": d3rlpy.__version__, "torch": torch.__version__, "python": platform.python_version()},
+        "dataset_sha256": dataset_sha256(data),
     }
     atomic_write_text(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
     if verbose and results:

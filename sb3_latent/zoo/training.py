@@ -22,6 +22,7 @@ import numpy as np
 
 from sb3_latent.atomic import atomic_copy, atomic_write_text, remove_stale_temp_files, save_model
 from sb3_latent.data import load
+from sb3_latent.data.suites import dataset_sha256
 from sb3_latent.evaluation import vec_env
 from sb3_latent.offline import latest_checkpoint, train_offline
 from sb3_latent.ope.callback import OPE_BEST_MODEL
@@ -390,6 +391,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
     summary = _summary(
         args, algo, model, env_name, run_dir, time.perf_counter() - start, info, artifacts, resumed_from
     )
+    summary["dataset_sha256"] = dataset_sha256(data)  # the whole dataset, the OPE split's held-out part included
     if ope is not None:
         summary.update(ope_summary(ope, run_dir))
     atomic_write_text(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
