@@ -15,7 +15,7 @@ ALGO ?= plas
 # 3 of the 6 runs fell below it by 30k (benchmarks/README.md, "suite grid").
 DEMO_STEPS ?= 10000
 
-.PHONY: demo test install install-dev lint bench clean
+.PHONY: demo test install install-dev lint bench clean datasets
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -49,6 +49,11 @@ install-dev: $(VENV)/.installed-dev
 # The main job: PLAS trained offline on the bundled Hopper dataset (no download), then evaluated.
 demo: $(VENV)/.installed
 	$(BIN)/sb3-latent train --algo $(ALGO) --dataset $(DATASET) --n-timesteps $(DEMO_STEPS)
+
+# The committed benchmark suites (benchmarks/data/*: arrays, SHA-256-checked) as Minari datasets under
+# MINARI_DATASETS_PATH (default ~/.minari/datasets); SUITE=walker2d restores one suite.
+datasets: $(VENV)/.installed
+	$(BIN)/sb3-latent datasets restore $(if $(SUITE),--suite $(SUITE))
 
 test: $(VENV)/.installed-dev
 	$(BIN)/python -m pytest tests
