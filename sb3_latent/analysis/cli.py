@@ -1,4 +1,4 @@
-"""``sb3-latent analyze q-error | phi-sweep | dqs-tn | ope``: the parsers and the functions running them."""
+"""``sb3-latent analyze q-error | phi-sweep | dqs-tn | ope | cvae``: the parsers and the functions running them."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import argparse
 import time
 
 from sb3_latent import analysis
+from sb3_latent.analysis.cvae_report import CVAE_REPORT_JSON, CVAE_REPORT_PNG
 from sb3_latent.analysis.ope import add_ope_parser
 from sb3_latent.analysis.phi import phi_sweep
 from sb3_latent.analysis.q_estimation import (
@@ -33,7 +34,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         formatter_class=HelpFormatter,
         description=analysis.__doc__,
     )
-    analyses = p.add_subparsers(dest="analysis", required=True, metavar="{q-error,phi-sweep,dqs-tn,ope}")
+    analyses = p.add_subparsers(dest="analysis", required=True, metavar="{q-error,phi-sweep,dqs-tn,ope,cvae}")
 
     q = analyses.add_parser(
         "q-error",
@@ -99,6 +100,35 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     tn.set_defaults(func=_run_dqs_tn)
     add_ope_parser(analyses)
 
+    cv = analyses.add_parser(
+        "cvae",
+        help="PLAS's CVAE on its dataset: reconstruction, KL, latent dims in use, where the latent box decodes",
+        formatter_class=HelpFormatter,
+        description=(
+            "Measure a PLAS run's CVAE (RUN_DIR/cvae.safetensors on the run's dataset), or any CVAE file on a\n"
+            "dataset (--cvae PATH --dataset ID, e.g. a cached one: CACHE/<key>/cvae.safetensors, its\n"
+            "cvae.json names the dataset): per-dimension reconstruction error against the action's std,\n"
+            "KL per latent dimension, dimensions in use, encoder means beyond the latent bound, and the\n"
+            "distance of box decodes (uniform draws, corners, re-encoded) to the actions of nearby data\n"
+            f"states, in action stds. Prints the tables, writes {CVAE_REPORT_JSON} and {CVAE_REPORT_PNG}.\n\n"
+            "  sb3-latent analyze cvae logs/plas/sb3-latent-hopper-mixed-v0_1\n"
+            "  sb3-latent analyze cvae --cvae ~/.cache/sb3-latent/cvae/<key>/cvae.safetensors --dataset sb3-latent/hopper/mixed-v0"
+        ),
+    )
+    cv.add_argument("run_dir", nargs="?", metavar="RUN_DIR", help="a PLAS run folder (LOG_DIR/plas/<dataset slug>_<N>)")
+    cv.add_argument("--cvae", default=None, metavar="PATH", help="a CVAE file instead of a run folder's")
+    cv.add_argument("--dataset", default=None, metavar="ID", help="the dataset of --cvae (default: its cvae.json's)")
+    cv.add_argument("--max-latent-action", type=float, default=None, metavar="B",
+                    help="the latent box's bound (default: the run's, else 2.0)")  # fmt: skip
+    cv.add_argument("--n-samples", type=int, default=20_000, help="data points measured (a random subset)")
+    cv.add_argument("--n-states", type=int, default=1_000, help="held-out states at which the box is decoded")
+    cv.add_argument("--n-draws", type=int, default=32, help="uniform draws, and corners, per state")
+    cv.add_argument("--seed", type=int, default=0)
+    cv.add_argument(
+        "--out", default=None, metavar="DIR", help="folder of the JSON and PNG (default: RUN_DIR, or the CVAE's)"
+    )
+    cv.set_defaults(func=_run_cvae)
+
 
 def _run_q_error(args: argparse.Namespace) -> int:
     """Run ``analyze q-error`` on every run folder; exit code 2 when one of them failed."""
@@ -135,6 +165,49 @@ def _run_q_error(args: argparse.Namespace) -> int:
                 f"{r.run_dir}: reward scale {r.reward_scale:.4g}, shift {r.reward_shift:g}, gamma {r.gamma:g}; wrote {', '.join(r.files.values())}"
             )
     return ERROR_EXIT_CODE if failed else 0
+
+
+def _run_cvae(args: argparse.Namespace) -> int:
+    """Run ``analyze cvae`` on a run folder or a CVAE file."""
+    import json
+    from pathlib import Path
+
+    from sb3_latent.analysis.cvae_report import cvae_table, cvae_warning, data_report, run_dir_report, write_cvae_report
+    from sb3_latent.data import DatasetError
+
+    kwargs = {"n_samples": args.n_samples, "n_states": args.n_states, "n_draws": args.n_draws, "seed": args.seed}
+    try:
+        if (args.run_dir is None) == (args.cvae is None):
+            raise ConfigError("give a PLAS run folder, or --cvae PATH (with --dataset ID), not both")
+        if args.run_dir is not None:
+            if args.max_latent_action is not None:
+                kwargs["max_latent_action"] = args.max_latent_action
+            report, meta = run_dir_report(args.run_dir, **kwargs)
+            out = args.out or args.run_dir
+        else:
+            import sb3_latent.data as sd
+            from sb3_latent.models.cvae import ConditionalVAE
+
+            path = Path(args.cvae)
+            dataset = args.dataset
+            if dataset is None and (path.parent / "cvae.json").is_file():
+                dataset = json.loads((path.parent / "cvae.json").read_text()).get("dataset")
+            if dataset is None:
+                raise ConfigError(f"which dataset was {path} trained on? Give --dataset ID.")
+            bound = 2.0 if args.max_latent_action is None else args.max_latent_action
+            report = data_report(ConditionalVAE.load(path), sd.load(dataset), bound, **kwargs)
+            meta = {"dataset": dataset, "cvae": str(path), "max_latent_action": bound}
+            out = args.out or path.parent
+    except (ConfigError, DatasetError, FileNotFoundError, ValueError) as exc:
+        return print_error("analyze cvae", exc)
+    print(f"CVAE {meta['cvae']} on {meta['dataset']} (latent bound {meta['max_latent_action']:g})\n")
+    print(cvae_table(report))
+    warning = cvae_warning(report)
+    if warning is not None:
+        print(f"\nWarning: {warning}")
+    files = write_cvae_report(report, out, title=f"{meta['dataset']}: {meta['cvae']}", **meta)
+    print(f"\nwrote {files['json']}, {files['png']}")
+    return 0
 
 
 def _run_phi_sweep(args: argparse.Namespace) -> int:

@@ -15,6 +15,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -29,6 +30,7 @@ from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.plas.agent import CVAE_FILE
 from sb3_latent.plas.buffers import LatentReplayBuffer
 from sb3_latent.plas.cache import cached_cvae, cvae_settings, default_cache_dir
+from sb3_latent.plas.diagnostics import attach_latent_diagnostics
 from sb3_latent.plas.plas import PLAS
 from sb3_latent.plas.policies import LatentTD3Policy
 from sb3_latent.plas.wrapper import LatentActionWrapper
@@ -112,6 +114,7 @@ def make_plas(
     wrapped = LatentActionWrapper(
         data.make_env() if env is None else env, cvae, max_latent_action=max_latent_action, phi=phi
     )
+    warn_on_cvae(wrapped.cvae, data, max_latent_action)
 
     policy_kwargs = wrapped.policy_kwargs(**dict(td3_kwargs.pop("policy_kwargs", None) or {}))
     if variant == "latent_critic":
@@ -126,7 +129,22 @@ def make_plas(
     model = cls(
         policy, wrapped, seed=seed, device=device, verbose=verbose, policy_kwargs=policy_kwargs, **td3_kwargs
     )
+    attach_latent_diagnostics(model)
     return PLASSetup(model, wrapped, wrapped.latent_buffer(data, device=model.device), info)
+
+
+def warn_on_cvae(cvae: ConditionalVAE, data: OfflineData, max_latent_action: float) -> str | None:
+    """Print one line to stderr when ``cvae`` fails the CVAE report's thresholds (``cvae_warning``)."""
+    from sb3_latent.analysis.cvae_report import cvae_warning, data_report
+
+    if len(data) < 4:
+        return None
+    # a quick report (about 0.1 s): the thresholds read medians and shares, stable at this size
+    report = data_report(cvae, data, max_latent_action, n_samples=5_000, n_states=256, n_draws=16)
+    message = cvae_warning(report)
+    if message is not None:
+        print(f"Warning: {message}", file=sys.stderr)
+    return message
 
 
 def load_plas(
@@ -142,4 +160,5 @@ def load_plas(
     from sb3_latent.plas.agent import load_latent_model
 
     wrapped = LatentActionWrapper(env, cvae, max_latent_action=max_latent_action, phi=phi)
-    return load_latent_model(plas_class(variant), path, cvae, env=wrapped, device=device), wrapped
+    model = load_latent_model(plas_class(variant), path, cvae, env=wrapped, device=device)
+    return attach_latent_diagnostics(model), wrapped

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from typing import Any, Literal
 
 import numpy as np
@@ -47,6 +48,10 @@ class DecodingCritic(ContinuousCritic):
     def forward_env_actions(self, obs: th.Tensor, env_actions: th.Tensor) -> tuple[th.Tensor, ...]:
         """All Q values of env actions already scaled to [-1, 1] (e.g. the dataset's own actions)."""
         return super().forward(obs, env_actions)
+
+    def q1_forward_env_actions(self, obs: th.Tensor, env_actions: th.Tensor) -> th.Tensor:
+        """Q1 of env actions already scaled to [-1, 1]."""
+        return super().q1_forward(obs, env_actions)
 
 
 class _LRScaleMixin:
@@ -133,6 +138,8 @@ class LatentTD3Policy(TD3Policy):
         self.phi = float(phi)
         self.critic_input = critic_input
         self.actor_lr_scale = float(actor_lr_scale)
+        #: called when training starts a ``train()`` call (``plas.diagnostics.attach_latent_diagnostics``)
+        self.train_start_hook: Callable[[], None] | None = None
         super().__init__(observation_space, action_space, lr_schedule, net_arch=net_arch, **kwargs)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -163,6 +170,18 @@ class LatentTD3Policy(TD3Policy):
                 f"action_dim={cvae.action_dim}) with phi={self.phi}"
             )
         return LatentActionDecoder(cvae, max_latent_action=float(space.high[0]), phi=self.phi)
+
+    def set_training_mode(self, mode: bool) -> None:
+        super().set_training_mode(mode)
+        # The first statement of SB3's TD3.train() (and PLAS.train()): the one place stock TD3's
+        # update lets the policy log what it does in the latent box (plas/diagnostics.py).
+        if mode and self.train_start_hook is not None:
+            self.train_start_hook()
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["train_start_hook"] = None  # holds the model by weak reference: not picklable, not saved
+        return state
 
     def make_critic(self, features_extractor: Any = None) -> ContinuousCritic:
         if self.latent_decoder is None:
