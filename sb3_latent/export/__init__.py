@@ -1,7 +1,7 @@
 """Export a trained policy as ONE file: raw flat observations (B, obs_dim) in, env actions (B, action_dim) out.
 
-    sb3_latent.export(model, "policy.onnx")                        # or format="torchscript"
-    sb3-latent export logs/plas/sb3-latent-hopper-mixed-v0_1 --format onnx -o policy.onnx
+    sb3_latent.export(model, "policy.onnx")                        # "policy.pt": TorchScript
+    sb3-latent export logs/plas/sb3-latent-hopper-mixed-v0_1 -o policy.onnx
 
 Observation normalisation and action rescaling are inside the graph; PLAS exports actor, latent
 box, CVAE decoder (and PLAS+P's residual) in one graph; the diffusion policies their whole T-step
@@ -29,6 +29,8 @@ _LAZY = {
     "export_onnx": "writers",
     "export_torchscript": "writers",
     "FORMATS": "writers",
+    "SUFFIX_FORMATS": "writers",
+    "file_format": "writers",
 }
 
 __all__ = sorted([*_LAZY, "runner_path"])

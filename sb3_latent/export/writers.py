@@ -25,6 +25,8 @@ from sb3_latent.export.build import policy_graph
 from sb3_latent.export.graphs import BATCH, ExportError, PolicyGraph
 
 FORMATS = ("onnx", "torchscript")
+#: the format a file name's suffix means (as d3rlpy's ``save_policy`` reads it)
+SUFFIX_FORMATS = {".onnx": "onnx", ".pt": "torchscript", ".ts": "torchscript"}
 #: the key of the graph's metadata in an ONNX file, and the extra file of a TorchScript one
 METADATA_KEY = "sb3_latent"
 TORCHSCRIPT_METADATA = "sb3_latent.json"
@@ -59,7 +61,9 @@ class _Checked(nn.Module):
     def __init__(self, graph: PolicyGraph):
         super().__init__()
         self.graph = graph
-        self.shapes = [(name, [-1 if d == BATCH else int(d) for d in shape]) for name, shape in graph.input_shapes.items()]
+        self.shapes = [
+            (name, [-1 if d == BATCH else int(d) for d in shape]) for name, shape in graph.input_shapes.items()
+        ]
 
     def forward(self, *inputs: th.Tensor) -> th.Tensor:
         if len(inputs) != len(self.shapes):
@@ -123,10 +127,27 @@ def export_torchscript(graph: PolicyGraph, path: str | os.PathLike) -> Path:
     return path
 
 
+def file_format(path: str | os.PathLike, format: str | None = None) -> str:
+    """The format to write ``path`` in: its suffix's (:data:`SUFFIX_FORMATS`), else ``format``, else ONNX.
+
+    :raises ExportError: ``format`` is none of :data:`FORMATS`, or the suffix means another one.
+    """
+    if format is not None and format not in FORMATS:
+        raise ExportError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+    suffix = Path(path).suffix.lower()
+    by_suffix = SUFFIX_FORMATS.get(suffix)
+    if by_suffix is not None and format is not None and format != by_suffix:
+        raise ExportError(
+            f"{Path(path).name}: the suffix {suffix} means {by_suffix}, but the format given is {format}; "
+            f"drop the format or name the file {Path(path).with_suffix('.onnx' if format == 'onnx' else '.pt').name}"
+        )
+    return by_suffix or format or "onnx"
+
+
 def export(
     model_or_agent: Any,
     path: str | os.PathLike,
-    format: str = "onnx",
+    format: str | None = None,
     env: Any = None,
 ) -> Path:
     """Export a trained model or agent as ONE file: raw flat observations in, env actions out.
@@ -138,14 +159,14 @@ def export(
 
     :param model_or_agent: An SB3 model (BC, TD3, DDPG, SAC, DQS, Diffusion-QL / -BC, PLAS in its
         latent wrapper) or policy, or a :class:`~sb3_latent.plas.PLASAgent`.
-    :param path: The file to write.
+    :param path: The file to write; its suffix says the format (``.onnx``; ``.pt`` or ``.ts``: TorchScript).
     :param format: ``"onnx"`` (serve with ``onnxruntime`` or ``onnx_runner.py``) or ``"torchscript"``
-        (``torch.jit.load``).
+        (``torch.jit.load``), for a file name whose suffix says neither (default: ONNX); one the suffix
+        contradicts raises :class:`ExportError` (:func:`file_format`).
     :param env: For a PLAS model whose own env does not hold its ``LatentActionWrapper``: the wrapper.
     :return: ``path``.
     """
-    if format not in FORMATS:
-        raise ExportError(f"format must be one of {', '.join(FORMATS)}, got {format!r}")
+    format = file_format(path, format)
     graph = policy_graph(model_or_agent, env=env)
     with atomic_path(path) as tmp:  # whole or absent, as every file the package writes
         (export_onnx if format == "onnx" else export_torchscript)(graph, tmp)

@@ -42,6 +42,15 @@ def _algo(value: str) -> str:
         raise argparse.ArgumentTypeError(str(exc).removeprefix(f"--algo {value}: ")) from None
 
 
+def _run_algo(value: str) -> str:
+    """ALGO, or ``finetune-ALGO``: the folder of the fine-tuning runs of ALGO."""
+    from sb3_latent.zoo.runs import FINETUNE_PREFIX
+
+    if value.startswith(FINETUNE_PREFIX):
+        return FINETUNE_PREFIX + _algo(value.removeprefix(FINETUNE_PREFIX))
+    return _algo(value)
+
+
 def _hyperparam(value: str) -> str:
     if ":" not in value or not value.partition(":")[0].strip():
         raise argparse.ArgumentTypeError(f"expected key:value (e.g. learning_rate:3e-4), got {value!r}")
@@ -55,8 +64,19 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     _plot_parser(sub)
 
 
-def _add_run_selection(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--algo", required=True, type=_algo, metavar="ALGO", help=f"{ALGO_HELP} (required)")
+def _add_run_selection(p: argparse.ArgumentParser, finetune_runs: bool = False) -> None:
+    algo_help = (
+        f"{ALGO_HELP}; finetune-ALGO: a fine-tuning run of ALGO (LOG_DIR/finetune-ALGO/)"
+        if finetune_runs
+        else ALGO_HELP
+    )
+    p.add_argument(
+        "--algo",
+        required=True,
+        type=_run_algo if finetune_runs else _algo,
+        metavar="ALGO",
+        help=f"{algo_help} (required)",
+    )
     p.add_argument(
         "--dataset",
         required=True,
@@ -151,9 +171,7 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
 def add_run_flags(p: argparse.ArgumentParser, hyperparams_help: str, tensorboard_help: str, resume_help: str) -> None:
     """The flags ``train`` shares with ``finetune``: --eval-episodes, --device, --num-threads, --hyperparams, -tb,
     --no-progress, --resume, --exp-id and --keep-checkpoints (the help texts that differ are given)."""
-    p.add_argument(
-        "--eval-episodes", type=int_at_least(1), default=10, metavar="N", help="episodes per evaluation"
-    )
+    p.add_argument("--eval-episodes", type=int_at_least(1), default=10, metavar="N", help="episodes per evaluation")
     p.add_argument(
         "--device",
         choices=("auto", "cpu", "cuda", "mps"),
@@ -161,9 +179,7 @@ def add_run_flags(p: argparse.ArgumentParser, hyperparams_help: str, tensorboard
         help="torch device; cuda or mps must be available (auto: cuda when it is, else cpu)",
     )
     add_num_threads_argument(p)
-    p.add_argument(
-        "--hyperparams", nargs="+", type=_hyperparam, default=[], metavar="KEY:VALUE", help=hyperparams_help
-    )
+    p.add_argument("--hyperparams", nargs="+", type=_hyperparam, default=[], metavar="KEY:VALUE", help=hyperparams_help)
     p.add_argument("-tb", "--tensorboard-log", default=None, metavar="TENSORBOARD_DIR", help=tensorboard_help)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--resume", action="store_true", help=resume_help)
@@ -247,16 +263,53 @@ def _enjoy_parser(sub: argparse._SubParsersAction) -> None:
         help="roll out a trained agent in its env, print returns and normalized score",
         formatter_class=ZooHelpFormatter,
         description=(
-            "Load the final model of a run (or its last checkpoint) and roll it out.\n\n"
-            "  sb3-latent enjoy --algo plas --dataset sb3-latent/hopper/mixed-v0 --n-episodes 5 --deterministic"
+            "Load the final model of a run (or its last checkpoint) and roll it out, deterministically as training\n"
+            "evaluates. By default the episodes are those of the run's evaluation at the model's step, seeded as\n"
+            "training seeded them: the final model scores summary.json's final_return, --load-best its best_return.\n\n"
+            "  sb3-latent enjoy --algo plas --dataset sb3-latent/hopper/mixed-v0\n"
+            "  sb3-latent enjoy --algo iql --dataset sb3-latent/hopper/mixed-v0 --load-best --seed 0 --n-episodes 5\n"
+            "  sb3-latent enjoy --algo finetune-iql --dataset sb3-latent/hopper/mixed-v0 --load-checkpoint 20000"
         ),
     )
-    _add_run_selection(p)
+    _add_run_selection(p, finetune_runs=True)
     _add_exp_id(p)
     p.add_argument(
-        "--n-episodes", type=int_at_least(1), default=10, metavar="K", help="episodes to roll out"
+        "--n-episodes",
+        type=int_at_least(1),
+        default=None,
+        metavar="K",
+        help="episodes to roll out (default: the run's --eval-episodes)",
     )
-    p.add_argument("--deterministic", action="store_true", help="deterministic actions")
+    acting = p.add_mutually_exclusive_group()
+    acting.add_argument("--stochastic", action="store_true", help="sample actions (default: deterministic)")
+    acting.add_argument(
+        "--deterministic",
+        action="store_true",
+        help="deterministic actions (default: on; the flag is kept for rl-zoo's command lines)",
+    )
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--load-best", action="store_true", help="the run's best model (best_model.zip)")
+    which.add_argument(
+        "--load-checkpoint",
+        type=int_at_least(0),
+        default=None,
+        metavar="STEP",
+        help="the run's checkpoint at STEP (checkpoints/rl_model_STEP_steps.zip) (default: the final model)",
+    )
+    which.add_argument("--load-last-checkpoint", action="store_true", help="the run's latest checkpoint")
+    p.add_argument(
+        "--seed",
+        type=int_at_least(0),
+        default=None,
+        metavar="S",
+        help="fresh episodes, the env seeded S (default: replay the run's evaluation at the model's step)",
+    )
+    p.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda", "mps"),
+        default="auto",
+        help="torch device; cuda or mps must be available (auto: cuda when it is, else cpu)",
+    )
     p.add_argument("--render", action="store_true", help="render the env on screen (render_mode='human')")
     p.add_argument(
         "--record-video",
@@ -270,18 +323,25 @@ def _enjoy_parser(sub: argparse._SubParsersAction) -> None:
 
 def _run_enjoy(args: argparse.Namespace) -> int:
     from sb3_latent.zoo.rollout import enjoy
+    from sb3_latent.zoo.validation import check_device
 
     try:
+        check_device(args.device)
         enjoy(
             args.algo,
             args.dataset,
             log_folder=args.log_folder,
             exp_id=args.exp_id,
             n_episodes=args.n_episodes,
-            deterministic=args.deterministic,
+            deterministic=not args.stochastic,
             render=args.render,
             record_video=args.record_video,
+            device=args.device,
             gym_packages=args.gym_packages,
+            load_best=args.load_best,
+            load_checkpoint=args.load_checkpoint,
+            load_last_checkpoint=args.load_last_checkpoint,
+            seed=args.seed,
         )
     except known_errors() as exc:
         return print_error("enjoy", exc)

@@ -25,6 +25,7 @@ import yaml
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, make_output_format
 
 from sb3_latent.atomic import atomic_write_text
+from sb3_latent.checkpoints import checkpoint_path, checkpoints
 from sb3_latent.data import dataset_env, dataset_score_fn, dataset_spaces_env
 from sb3_latent.offline import latest_checkpoint
 from sb3_latent.zoo.config import ConfigError, parse_value
@@ -36,6 +37,8 @@ FINAL_MODEL = "final_model.zip"
 BEST_MODEL = "best_model.zip"
 CHECKPOINT_DIR = "checkpoints"
 CVAE_CACHE_DIR = "cvae_cache"
+#: ``sb3-latent finetune`` writes its runs of ALGO to ``LOG_DIR/finetune-ALGO/``
+FINETUNE_PREFIX = "finetune-"
 
 
 def dataset_slug(dataset_id: str) -> str:
@@ -43,13 +46,18 @@ def dataset_slug(dataset_id: str) -> str:
     return dataset_id.strip("/").replace("/", "-")
 
 
+def algo_folder(algo: str) -> str:
+    """The folder under LOG_DIR of ``algo``'s runs: its registry name, or ``finetune-ALGO`` for fine-tuning runs."""
+    source = algo.removeprefix(FINETUNE_PREFIX)
+    name = get_algo(source).name
+    return FINETUNE_PREFIX + name if source != algo else name
+
+
 def run_ids(log_folder: str | Path, algo: str, dataset_id: str) -> list[int]:
     """The N of every ``LOG_DIR/ALGO/<slug>_<N>`` folder, sorted (rl-zoo's ``get_latest_run_id`` rule)."""
     slug = dataset_slug(dataset_id)
     ids = []
-    for path in glob.glob(
-        os.path.join(glob.escape(str(Path(log_folder) / algo)), glob.escape(slug) + "_[0-9]*")
-    ):
+    for path in glob.glob(os.path.join(glob.escape(str(Path(log_folder) / algo)), glob.escape(slug) + "_[0-9]*")):
         name = os.path.basename(path)
         suffix = name[len(slug) + 1 :]
         if name.startswith(slug + "_") and suffix.isdigit() and os.path.isdir(path):
@@ -68,9 +76,7 @@ def run_folder(log_folder: str | Path, algo: str, dataset_id: str, exp_id: int =
         )
     exp = ids[-1] if exp_id == 0 else exp_id
     if exp not in ids:
-        raise ConfigError(
-            f"--exp-id {exp_id}: no run {base / f'{dataset_slug(dataset_id)}_{exp_id}'}; runs: {ids}."
-        )
+        raise ConfigError(f"--exp-id {exp_id}: no run {base / f'{dataset_slug(dataset_id)}_{exp_id}'}; runs: {ids}.")
     return base / f"{dataset_slug(dataset_id)}_{exp}"
 
 
@@ -127,9 +133,7 @@ class ResumableCSVOutputFormat(CSVOutputFormat):
             self.file.flush()
 
 
-def make_logger(
-    run_dir: Path, verbose: int, tensorboard_dir: Path | None, keep_until: int | None = None
-) -> Logger:
+def make_logger(run_dir: Path, verbose: int, tensorboard_dir: Path | None, keep_until: int | None = None) -> Logger:
     formats = [ResumableCSVOutputFormat(str(run_dir / "progress.csv"), keep_until)]
     if verbose:
         formats.insert(0, HumanOutputFormat(sys.stdout))
@@ -152,6 +156,29 @@ def model_path(run_dir: Path) -> Path:
     if checkpoint is None:
         raise ConfigError(f"{run_dir} holds no model ({FINAL_MODEL}) nor checkpoint yet.")
     return checkpoint
+
+
+def best_model_path(run_dir: Path) -> Path:
+    """The run's best model, ``best_model.zip`` (written at each evaluation that beat the previous ones)."""
+    if not (run_dir / BEST_MODEL).is_file():
+        raise ConfigError(
+            f"{run_dir} has no {BEST_MODEL} (no evaluation yet): drop --load-best to take the final model."
+        )
+    return run_dir / BEST_MODEL
+
+
+def checkpoint_model_path(run_dir: Path, step: int | None = None) -> Path:
+    """The checkpoint at gradient (fine-tuning: env) step ``step``; None: the latest valid one."""
+    if step is None:
+        path = latest_checkpoint(run_dir / CHECKPOINT_DIR)
+        if path is None:
+            raise ConfigError(f"{run_dir / CHECKPOINT_DIR} holds no checkpoint.")
+        return path
+    path = checkpoint_path(run_dir / CHECKPOINT_DIR, step)
+    if not path.is_file():
+        steps = [s for s, _ in checkpoints(run_dir / CHECKPOINT_DIR)]
+        raise ConfigError(f"--load-checkpoint {step}: no {path}; checkpoints at steps: {steps or 'none'}.")
+    return path
 
 
 @dataclass
@@ -185,12 +212,14 @@ def load_run(
     device: str = "auto",
     env_kwargs: dict[str, Any] | None = None,
     env_hook: Any = None,
+    model_file: str | Path | None = None,
 ) -> LoadedRun:
-    """Load a ``train`` run folder: its final model (else last checkpoint) in its own env.
+    """Load a ``train`` (or ``finetune``) run folder: its final model (else last checkpoint) in its own env.
 
     :param env_kwargs: extra ``gym.make`` arguments (e.g. ``render_mode``).
     :param env_hook: ``env -> env`` applied to the dataset's env before the algorithm's own
         wrapper (e.g. ``RecordVideo``, so the video shows the raw env).
+    :param model_file: the model zip to load instead (:func:`best_model_path`, :func:`checkpoint_model_path`).
     """
     run = Path(run_dir)
     if not (run / "args.yml").is_file() or not (run / "config.yml").is_file():
@@ -203,7 +232,7 @@ def load_run(
     env = run_env(saved_args, **kwargs)
     if env_hook is not None:
         env = env_hook(env)
-    model, env = spec.load(model_path(run), env, run, hp, device=device)
+    model, env = spec.load(Path(model_file) if model_file else model_path(run), env, run, hp, device=device)
     score_fn = dataset_score_fn(dataset)
     return LoadedRun(run, spec.name, str(saved_args["dataset"]), model, env, hp, saved_args, score_fn)
 
@@ -215,9 +244,7 @@ def find_runs(paths: Sequence[str | Path]) -> list[Path]:
         if not path.exists():
             raise ConfigError(f"{path} does not exist.")
         found = (
-            [path]
-            if (path / "evaluations.npz").is_file()
-            else sorted(p.parent for p in path.rglob("evaluations.npz"))
+            [path] if (path / "evaluations.npz").is_file() else sorted(p.parent for p in path.rglob("evaluations.npz"))
         )
         runs += [r for r in found if r not in runs]
     if not runs:
