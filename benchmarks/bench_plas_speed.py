@@ -136,11 +136,31 @@ def plain_loop(data, cvae, steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
-def cvae_steps_per_s(data, steps: int) -> float:
-    from sb3_latent.models import train_cvae
+def cvae_steps_per_s(data, steps: int, hidden_sizes: tuple[int, ...] = (750, 750)) -> float:
+    """Steps/s of PLAS's CVAE stage (``train_cvae``: its progress bar off, its NaN check and loss sums on)."""
+    from sb3_latent.plas.cvae_training import train_cvae
 
     t0 = time.perf_counter()
-    train_cvae(data, n_steps=steps, batch_size=100, progress_bar=False, device="cpu", seed=0)
+    train_cvae(data, n_steps=steps, batch_size=100, hidden_sizes=hidden_sizes, progress_bar=False, device="cpu", seed=0)
+    return steps / (time.perf_counter() - t0)
+
+
+def plain_cvae_steps_per_s(data, steps: int, hidden_sizes: tuple[int, ...] = (750, 750)) -> float:
+    """Steps/s of the same maths as a bare loop: the same model, loss and Adam, no checks, logging or bar."""
+    from sb3_latent.models import ConditionalVAE
+
+    th.manual_seed(0)
+    obs = th.as_tensor(np.asarray(data.observations, dtype=np.float32))
+    actions = th.as_tensor(np.asarray(data.scaled_actions(), dtype=np.float32))
+    model = ConditionalVAE(obs.shape[1], actions.shape[1], hidden_sizes=hidden_sizes).train()
+    optimizer = th.optim.Adam(model.parameters(), lr=1e-4)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        idx = th.randint(len(obs), (100,))
+        loss = model.loss(obs[idx], actions[idx])[0]
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
     return steps / (time.perf_counter() - t0)
 
 
@@ -175,7 +195,11 @@ def main() -> None:
         for _ in range(args.repeats):
             for name, fn in rows.items():
                 results[name] = max(results[name], fn())
-        cvae_rate = cvae_steps_per_s(data, max(200, args.steps))
+        cvae_steps = max(1000, args.steps)
+        cvae_rates = {"ours": 0.0, "plain": 0.0}
+        for _ in range(args.repeats):  # interleaved, as above
+            cvae_rates["ours"] = max(cvae_rates["ours"], cvae_steps_per_s(data, cvae_steps))
+            cvae_rates["plain"] = max(cvae_rates["plain"], plain_cvae_steps_per_s(data, cvae_steps))
 
     plain = results["plain PyTorch loop (reference maths)"]
     lines = [
@@ -187,7 +211,13 @@ def main() -> None:
         "| implementation | grad steps/s | vs plain loop |",
         "|---|---|---|",
         *[f"| {name} | {rate:.1f} | {rate / plain:.2f} |" for name, rate in results.items()],
-        f"| CVAE pre-training (`train_cvae`, batch 100) | {cvae_rate:.1f} | |",
+        "",
+        f"CVAE stage, 750-750, batch 100, {cvae_steps} steps a measurement:",
+        "",
+        "| implementation | grad steps/s | vs plain loop |",
+        "|---|---|---|",
+        f"| plain PyTorch loop (same model, loss, Adam) | {cvae_rates['plain']:.1f} | 1.00 |",
+        f"| `train_cvae` (PLAS's CVAE stage) | {cvae_rates['ours']:.1f} | {cvae_rates['ours'] / cvae_rates['plain']:.2f} |",
     ]
     table = "\n".join(lines)
     print(table)

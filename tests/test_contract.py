@@ -47,8 +47,8 @@ from sb3_latent.bc import BC
 from sb3_latent.data import OfflineData
 from sb3_latent.dqs import DQS, DiffusionBC, DiffusionQL
 from sb3_latent.iql import IQL
-from sb3_latent.models.cvae import train_cvae
 from sb3_latent.plas import PLASAgent, load_plas_agent, make_plas, save_plas_agent
+from sb3_latent.plas.cvae_training import train_cvae
 from sb3_latent.td3bc import TD3BC
 
 SMALL = [32, 32]

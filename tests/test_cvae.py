@@ -14,7 +14,8 @@ from safetensors.torch import save_file
 from stable_baselines3.common.logger import Logger
 
 from sb3_latent.data import OfflineData
-from sb3_latent.models.cvae import ConditionalVAE, train_cvae
+from sb3_latent.models.cvae import ConditionalVAE
+from sb3_latent.plas.cvae_training import train_cvae
 
 
 def _toy_data(n: int = 500, seed: int = 0) -> OfflineData:

@@ -26,8 +26,8 @@ from sb3_latent.analysis.cvae_report import (
     write_cvae_report,
 )
 from sb3_latent.data import from_arrays
-from sb3_latent.models.cvae import train_cvae
 from sb3_latent.plas import make_plas
+from sb3_latent.plas.cvae_training import train_cvae
 from sb3_latent.plas.diagnostics import latent_diagnostics
 from sb3_latent.plas.pipeline import warn_on_cvae
 

@@ -48,3 +48,15 @@ def test_the_ope_room_stands_below_the_zoo():
     """``zoo`` builds runs with OPE in them (``zoo.selection``), so OPE itself must not import ``zoo``."""
     modules = [*OPE_MODULES, "sb3_latent.ope.critics", "sb3_latent.ope.split"]
     assert loaded_after_import(modules, ("sb3_latent.zoo",)) == []
+
+
+def test_models_are_plain_torch():
+    """``sb3_latent.models`` holds torch modules only: importing it loads no Stable-Baselines3 and no algorithm."""
+    assert loaded_after_import(["sb3_latent.models"], ("stable_baselines3", "sb3_latent.plas", "sb3_latent.dqs")) == []
+
+
+def test_the_committed_suites_stay_out_of_the_wheel_and_the_sdist():
+    """benchmarks/data is the repository's, not the package's: no package path reaches it, MANIFEST.in prunes it."""
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert not any(p.startswith("benchmarks") for p in config["packages"])
+    assert "prune benchmarks" in (ROOT / "MANIFEST.in").read_text().splitlines()

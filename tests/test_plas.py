@@ -17,9 +17,10 @@ from stable_baselines3.common.policies import ContinuousCritic
 
 from sb3_latent.bc import BC
 from sb3_latent.data import OfflineData
-from sb3_latent.models.cvae import ConditionalVAE, train_cvae
+from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.offline import train_offline
 from sb3_latent.plas import PLAS, LatentActionWrapper, LatentTD3Policy, load_plas_agent, save_plas_agent
+from sb3_latent.plas.cvae_training import train_cvae
 from sb3_latent.plas.policies import DecodingCritic, lr_scaled
 
 A = np.array([-0.4, 0.3])

@@ -1,4 +1,5 @@
 from sb3_latent.plas.agent import PLASAgent, load_plas_agent, save_plas_agent
+from sb3_latent.plas.cvae_training import train_cvae
 from sb3_latent.plas.pipeline import VARIANTS, PLASSetup, load_plas, make_plas
 from sb3_latent.plas.plas import PLAS
 from sb3_latent.plas.policies import LatentTD3Policy
@@ -16,4 +17,5 @@ __all__ = [
     "find_latent_wrapper",
     "make_plas",
     "save_plas_agent",
+    "train_cvae",
 ]

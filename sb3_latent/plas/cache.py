@@ -92,7 +92,7 @@ def cached_cvae(
     """
     from stable_baselines3.common.logger import configure
 
-    from sb3_latent.models.cvae import train_cvae
+    from sb3_latent.plas.cvae_training import train_cvae
 
     key = cvae_cache_key(data, settings)
     folder = Path(cache_dir) / key
