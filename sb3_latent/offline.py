@@ -39,6 +39,12 @@ from sb3_latent.data import DatasetError, OfflineData
 from sb3_latent.evaluation import OfflineEvalCallback, find_callbacks
 
 
+def _next_base(cls: type) -> type:
+    """The class after :class:`OfflineAlgorithm` in ``cls``'s MRO (``OffPolicyAlgorithm``, or e.g. ``TD3``)."""
+    mro = cls.__mro__
+    return mro[mro.index(OfflineAlgorithm) + 1]
+
+
 def _spaces_match(a: spaces.Space, b: spaces.Space) -> bool:
     if isinstance(a, spaces.Box) and isinstance(b, spaces.Box):
         return a.shape == b.shape and np.allclose(a.low, b.low) and np.allclose(a.high, b.high)
@@ -257,50 +263,76 @@ def resume_offline(
     )
 
 
+#: SB3's off-policy arguments as they are offline, for every algorithm here and every SB3 one trained
+#: offline: a replay buffer of one transition (never filled: the dataset's buffer replaces it in
+#: :func:`train_offline`), no warm-up before the first gradient step.
+OFFLINE_DEFAULTS: dict[str, Any] = {"buffer_size": 1, "learning_starts": 0}
+
+
 class OfflineAlgorithm(OffPolicyAlgorithm):
-    """Base of our own algorithms (BC, DQS): ``learn()`` trains from a dataset with :func:`train_offline`.
+    """Base of every algorithm of ours: ``learn()`` trains from a dataset with :func:`train_offline`.
+
+    A subclass derives from it alone (BC, IQL, DQS) or from it and the SB3 algorithm whose networks
+    and update it reuses (``TD3BC(OfflineAlgorithm, TD3)``, ``PLAS(OfflineAlgorithm, TD3)``). Either
+    way its ``__init__`` calls ``super().__init__`` with its own arguments, sets its attributes, then
+    ``if _init_setup_model: self._setup_model(); self.set_dataset(dataset)``.
 
     The dataset is attached with ``dataset=`` or :meth:`set_dataset`, never in ``_setup_model``
     (``load()`` re-runs it and must not re-read data); it is not saved with the model.
+
+    Constructor arguments are checked by :meth:`check_arguments`, which the zoo calls too, so a bad
+    value gets the same message from the constructor and from the command line.
     """
 
     dataset: OfflineData | None = None
     #: ``learn()``'s default ``tb_log_name``
     default_tb_log_name: ClassVar[str] = "run"
+    #: constructor argument -> the values it accepts; read by :meth:`check_arguments` and the zoo
+    choices: ClassVar[dict[str, tuple[Any, ...]]] = {}
 
     def __init__(
         self,
         policy: str | type[BasePolicy],
         env: GymEnv | str | None,
         learning_rate: float | Schedule,
-        **off_policy_kwargs: Any,
+        **kwargs: Any,
     ):
-        """SB3's ``OffPolicyAlgorithm`` with what is fixed offline, where no env is stepped for data.
+        """The next class's ``__init__`` (SB3's ``OffPolicyAlgorithm`` or e.g. ``TD3``) with :data:`OFFLINE_DEFAULTS`.
 
-        A replay buffer of one transition (never allocated: the dataset's own buffer replaces it in
-        ``learn()``), no warm-up, ``train_freq=1`` and ``gradient_steps=1`` (unused:
-        :func:`train_offline` calls ``train()`` itself), no gSDE, Box actions only.
+        On ``OffPolicyAlgorithm`` itself: no gSDE and Box actions only, as SB3's TD3 fixes for
+        itself. On an SB3 algorithm: ``_init_setup_model=False``, as that algorithm would build its
+        networks before the subclass has set its own attributes; the subclass builds them.
 
-        :param off_policy_kwargs: the remaining ``OffPolicyAlgorithm`` arguments (``batch_size``,
-            ``tau``, ``gamma``, ``policy_kwargs``, ``verbose``, ``seed``, ``device``...).
+        :param kwargs: the remaining arguments of the next class (``batch_size``, ``tau``, ``gamma``,
+            ``policy_kwargs``, ``verbose``, ``seed``, ``device``...).
         """
-        super().__init__(
-            policy,
-            env,  # type: ignore[arg-type]
-            learning_rate,
-            buffer_size=1,
-            learning_starts=0,
-            train_freq=1,
-            gradient_steps=1,
-            sde_support=False,
-            supported_action_spaces=(spaces.Box,),
-            **off_policy_kwargs,
-        )
+        kwargs = {**OFFLINE_DEFAULTS, **kwargs}
+        if _next_base(type(self)) is OffPolicyAlgorithm:
+            kwargs.update(sde_support=False, supported_action_spaces=(spaces.Box,))
+        else:
+            kwargs["_init_setup_model"] = False
+        super().__init__(policy, env, learning_rate, **kwargs)  # type: ignore[arg-type]
+
+    @classmethod
+    def check_arguments(cls, **values: Any) -> None:
+        """Raise :class:`ValueError` for constructor arguments that cannot work, with the message the CLI shows.
+
+        Only the given arguments are checked: each of :attr:`choices`; a subclass adds the checks of
+        values wrong together (then it is given every argument, defaults filled).
+        """
+        for key, options in cls.choices.items():
+            if key in values and not any(values[key] is o or (isinstance(o, str) and values[key] == o) for o in options):
+                raise ValueError(f"{key} must be one of {', '.join(str(o) for o in options)}, got {values[key]!r}")
 
     def set_dataset(self, dataset: OfflineData | None) -> None:
         if dataset is not None:
             dataset.check_spaces(self.observation_space, self.action_space, what="model")
         self.dataset = dataset
+
+    def _training_data(self) -> OfflineData | ReplayBuffer:
+        """What ``learn()`` trains on: the attached dataset (PLAS: its buffer in the latent space)."""
+        assert self.dataset is not None
+        return self.dataset
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "dataset"]
@@ -336,7 +368,7 @@ class OfflineAlgorithm(OffPolicyAlgorithm):
         if self.env is None:  # e.g. after load() without env
             self.set_env(self.dataset.make_env())
         train_offline(
-            self, self.dataset, total_timesteps, callback=callback, log_interval=log_interval,
+            self, self._training_data(), total_timesteps, callback=callback, log_interval=log_interval,
             tb_log_name=self.default_tb_log_name if tb_log_name is None else tb_log_name,
             reset_num_timesteps=reset_num_timesteps, progress_bar=progress_bar, **train_offline_kwargs,
         )

@@ -13,25 +13,20 @@ from stable_baselines3.common.utils import update_learning_rate
 from torch import nn
 
 from sb3_latent.data import OfflineData
-from sb3_latent.dqs.policies import DiffusionPolicy, MlpPolicy
+from sb3_latent.dqs.policies import CANDIDATE_SELECTIONS, DiffusionPolicy, MlpPolicy
 from sb3_latent.dqs.utils import (
     Q_GUIDANCES,
     TARGET_UPDATES,
-    CosineSchedule,
-    CriticDivergenceError,
     check_critic,
-    check_dqs_args,
+    check_late_level,
     default_q_bound,
     late_chain,
-    make_lr_schedule,
     record_train_means,
+    resolve_target_update,
 )
-from sb3_latent.models.diffusion import GaussianDiffusion, NoisePredictor
+from sb3_latent.models.diffusion import SCHEDULES, GaussianDiffusion, NoisePredictor
 from sb3_latent.offline import OfflineAlgorithm
-
-# These names lived here: models saved before the split pickle the schedule as sb3_latent.dqs.dqs.CosineSchedule
-# and sb3_latent.zoo.validation reads the two choices from here, so they stay importable from this module.
-__all__ = ["DQS", "Q_GUIDANCES", "TARGET_UPDATES", "CosineSchedule", "CriticDivergenceError"]
+from sb3_latent.schedules import LR_DECAYS, make_lr_schedule
 
 
 class DQS(OfflineAlgorithm):
@@ -121,6 +116,13 @@ class DQS(OfflineAlgorithm):
     """
 
     default_tb_log_name: ClassVar[str] = "DQS"
+    choices: ClassVar[dict[str, tuple[Any, ...]]] = {
+        "q_guidance": Q_GUIDANCES,
+        "target_update": (*TARGET_UPDATES, None),
+        "lr_decay": LR_DECAYS,
+        "schedule": SCHEDULES,
+        "candidate_selection": CANDIDATE_SELECTIONS,
+    }
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"DiffusionPolicy": DiffusionPolicy, "MlpPolicy": MlpPolicy}
     policy: DiffusionPolicy
     actor: NoisePredictor
@@ -190,7 +192,12 @@ class DQS(OfflineAlgorithm):
             seed=seed,
             support_multi_env=True,
         )
-        target_update = check_dqs_args(q_guidance, target_update, reward_scale)
+        self.check_arguments(
+            q_guidance=q_guidance, target_update=target_update, lr_decay=lr_decay, schedule=schedule,
+            candidate_selection=candidate_selection, reward_scale=reward_scale, late_fraction=late_fraction,
+            n_diffusion_steps=n_diffusion_steps,
+        )  # fmt: skip
+        target_update = resolve_target_update(q_guidance, target_update)
         self.critic_learning_rate = critic_learning_rate
         self.lr_decay = lr_decay
         self.eta = eta
@@ -233,6 +240,16 @@ class DQS(OfflineAlgorithm):
             if dataset is not None:
                 self.set_dataset(dataset)
 
+    @classmethod
+    def check_arguments(cls, **values: Any) -> None:
+        """:attr:`choices`, ``reward_scale`` (``"auto"`` or a number) and the late variants' noise level."""
+        super().check_arguments(**values)
+        reward_scale = values.get("reward_scale", "auto")
+        if not (reward_scale == "auto" or (isinstance(reward_scale, (int, float)) and not isinstance(reward_scale, bool))):
+            raise ValueError(f"reward_scale must be 'auto' or a number, got {reward_scale!r}")
+        if {"q_guidance", "late_fraction", "n_diffusion_steps"} <= set(values):
+            check_late_level(values["q_guidance"], values["late_fraction"], values["n_diffusion_steps"])
+
     # -- setup ----------------------------------------------------------------------------------
     def _setup_lr_schedule(self) -> None:
         self.lr_schedule = make_lr_schedule(self.learning_rate, self.lr_decay)
@@ -255,9 +272,15 @@ class DQS(OfflineAlgorithm):
         self._create_aliases()
         n_steps, level0_is_clean = self.policy.n_diffusion_steps, self.diffusion.level0_is_clean
         self.late_level, self.late_stop_at_level0 = late_chain(
-            self.q_guidance, self.late_fraction, n_steps, self.late_final_step, level0_is_clean
+            self.late_fraction, n_steps, self.late_final_step, level0_is_clean
         )
-        self.train_critic = self.q_guidance != "none" or self.policy.n_action_candidates > 1
+        #: whether train() trains the critics: for the Q term, or to pick among candidate actions
+        self.trains_critic = self.q_guidance != "none" or self.policy.n_action_candidates > 1
+
+    @property
+    def train_critic(self) -> bool:
+        """Deprecated name of :attr:`trains_critic` (beside the method ``train()``)."""
+        return self.trains_critic
 
     def _create_aliases(self) -> None:
         self.actor = self.policy.actor
@@ -330,7 +353,7 @@ class DQS(OfflineAlgorithm):
             r = batch.rewards * self.reward_scale_ + self.reward_shift
 
             critic_loss = critic_grad_norm = q_mean = q_loss = zero
-            if self.train_critic:
+            if self.trains_critic:
                 # 1. Critic target from the EMA policy at s'.
                 with th.no_grad():
                     if self.max_q_backup:
@@ -372,7 +395,7 @@ class DQS(OfflineAlgorithm):
             # 6. EMA denoiser and critic targets.
             if step % self.ema_interval == 0 and step >= self.ema_start:
                 th._foreach_lerp_(ema_params, actor_params, 1.0 - self.ema_decay)
-            if self.train_critic:
+            if self.trains_critic:
                 if self.target_update == "polyak":
                     th._foreach_lerp_(target_params, critic_params, self.tau)
                 elif step % self.ema_interval == 0:
@@ -386,8 +409,8 @@ class DQS(OfflineAlgorithm):
         means = (sums / max(gradient_steps, 1)).tolist()
         max_q = float(max_abs_q)
         lr = self.actor.optimizer.param_groups[0]["lr"]
-        record_train_means(self.logger, means, max_q, self.train_critic, self.q_guidance, lr, self._n_updates)
-        if self.train_critic:
+        record_train_means(self.logger, means, max_q, self.trains_critic, self.q_guidance, lr, self._n_updates)
+        if self.trains_critic:
             check_critic(means[1], max_q, self.q_bound_, self._n_updates)
 
     # -- saving -----------------------------------------------------------------------------------

@@ -21,9 +21,11 @@ from sb3_latent.data import ObsNormalizer
 from sb3_latent.models.diffusion import GaussianDiffusion, NoisePredictor
 
 CANDIDATE_SELECTIONS = ("softmax", "argmax")
-#: What ``predict(deterministic=True)``'s noise is a function of (each observation, since 2026-12-17;
-#: before, one noise for every state). Caches of deterministic evaluations key on it.
-DETERMINISTIC_NOISE = "per_observation"
+#: What ``predict(deterministic=True)``'s noise is drawn from: a seed per observation. Caches of
+#: deterministic evaluations key on this label, so a new rule gets a new label.
+DETERMINISTIC_NOISE_RULE = "per_observation"
+#: the former name of :data:`DETERMINISTIC_NOISE_RULE` (a label, not the number ``DETERMINISTIC_NOISE_STD`` is)
+DETERMINISTIC_NOISE = DETERMINISTIC_NOISE_RULE
 
 
 class TwinCritic(nn.Module):

@@ -1,5 +1,4 @@
-"""What DQS's training uses besides the update itself: argument checks, learning-rate schedules, the divergence
-check and the logged means."""
+"""What DQS's training uses besides the update itself: argument checks, the divergence check and the logged means."""
 
 from __future__ import annotations
 
@@ -8,8 +7,9 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.type_aliases import Schedule
-from stable_baselines3.common.utils import FloatSchedule
+
+# Saved DQS models pickle their learning-rate schedule by this path.
+from sb3_latent.schedules import CosineSchedule  # noqa: F401
 
 #: DQS's ``q_guidance`` values (see :class:`~sb3_latent.dqs.DQS`)
 Q_GUIDANCES = ("late", "late_as_published", "full", "none")
@@ -17,50 +17,53 @@ Q_GUIDANCES = ("late", "late_as_published", "full", "none")
 TARGET_UPDATES = ("polyak", "as_published")
 
 
-def check_dqs_args(q_guidance: str, target_update: str | None, reward_scale: float | str) -> str:
-    """``target_update`` resolved (None: ``"as_published"`` with ``q_guidance="late_as_published"``, else
-    ``"polyak"``); a :class:`ValueError` for a ``q_guidance``, ``target_update`` or ``reward_scale`` DQS has not."""
-    if q_guidance not in Q_GUIDANCES:
-        raise ValueError(f"q_guidance must be one of {Q_GUIDANCES}, got {q_guidance!r}")
-    if target_update is None:
-        target_update = "as_published" if q_guidance == "late_as_published" else "polyak"
-    if target_update not in TARGET_UPDATES:
-        raise ValueError(f"target_update must be one of {TARGET_UPDATES}, got {target_update!r}")
-    if not (isinstance(reward_scale, (int, float)) or reward_scale == "auto"):
-        raise ValueError(f"reward_scale must be 'auto' or a number, got {reward_scale!r}")
-    return target_update
+def resolve_target_update(q_guidance: str, target_update: str | None) -> str:
+    """``target_update`` itself, or for None: ``"as_published"`` with ``q_guidance="late_as_published"``, else ``"polyak"``."""
+    if target_update is not None:
+        return target_update
+    return "as_published" if q_guidance == "late_as_published" else "polyak"
 
 
-def late_chain(
-    q_guidance: str, late_fraction: float, n_steps: int, late_final_step: bool | None, level0_is_clean: bool
-) -> tuple[int, bool]:
-    """The late variants' noise level n = int(late_fraction * T) (at most T - 1), and whether ``"late"``'s chain
-    stops at level 0 (``late_final_step`` False, or None where level 0 is already clean, and n >= 1).
+def late_level(late_fraction: float, n_steps: int) -> int:
+    """The late variants' noise level n = int(late_fraction * T), at most T - 1 (level T does not exist)."""
+    return min(int(late_fraction * n_steps), n_steps - 1)
 
-    :raises ValueError: ``q_guidance="late_as_published"`` with n < 1.
-    """
-    late_level = min(int(late_fraction * n_steps), n_steps - 1)
-    if q_guidance == "late_as_published" and late_level < 1:
-        raise ValueError("q_guidance='late_as_published' needs int(late_fraction * n_diffusion_steps) >= 1")
+
+def check_late_level(q_guidance: str, late_fraction: float, n_steps: int) -> None:
+    """Raise :class:`ValueError` for ``q_guidance="late_as_published"`` with a noise level n < 1: its one
+    denoising step is labelled n - 1."""
+    n = late_level(late_fraction, n_steps)
+    if q_guidance == "late_as_published" and n < 1:
+        raise ValueError(
+            f"q_guidance='late_as_published' needs a noise level min(int(late_fraction * n_diffusion_steps), "
+            f"n_diffusion_steps - 1) >= 1, got min(int({late_fraction:g} * {n_steps}), {n_steps - 1}) = {n}: "
+            "raise late_fraction or n_diffusion_steps"
+        )
+
+
+def late_chain(late_fraction: float, n_steps: int, late_final_step: bool | None, level0_is_clean: bool) -> tuple[int, bool]:
+    """The late variants' noise level (:func:`late_level`), and whether ``"late"``'s chain stops at level 0
+    (``late_final_step`` False, or None where level 0 is already clean, and n >= 1)."""
+    level = late_level(late_fraction, n_steps)
     final_step = not level0_is_clean if late_final_step is None else late_final_step
     # From level 0 the final step is the only one, so it always stays there.
-    return late_level, not final_step and late_level >= 1
+    return level, not final_step and level >= 1
 
 
 def record_train_means(
-    logger: Any, means: Sequence[float], max_abs_q: float, train_critic: bool, q_guidance: str, learning_rate: float, n_updates: int
+    logger: Any, means: Sequence[float], max_abs_q: float, trains_critic: bool, q_guidance: str, learning_rate: float, n_updates: int
 ) -> None:
     """Record one ``train()`` call's means (``bc_loss``, ``q_loss``, ``actor_q_loss``, ``mean_q``, ``actor_grad_norm``,
     ``critic_grad_norm``, in that order), max |Q|, the learning rate and the update count as ``train/*``, leaving out
     what the call did not train."""
     names = ["bc_loss", "q_loss", "actor_q_loss", "mean_q", "actor_grad_norm", "critic_grad_norm"]
     for name, value in zip(names, means, strict=False):
-        if name in ("q_loss", "mean_q", "critic_grad_norm") and not train_critic:
+        if name in ("q_loss", "mean_q", "critic_grad_norm") and not trains_critic:
             continue
         if name == "actor_q_loss" and q_guidance == "none":
             continue
         logger.record(f"train/{name}", value)
-    if train_critic:
+    if trains_critic:
         logger.record("train/max_abs_q", max_abs_q)
     logger.record("train/learning_rate", learning_rate)
     logger.record("train/n_updates", n_updates, exclude="tensorboard")
@@ -98,35 +101,3 @@ def default_q_bound(rewards: np.ndarray, reward_scale: float, reward_shift: floa
     scaled = rewards.astype(np.float64) * reward_scale + reward_shift
     r_max = float(np.abs(scaled).max()) if len(scaled) else 1.0
     return 10.0 * max(r_max, 1e-3) / (1.0 - gamma)
-
-
-class CosineSchedule:
-    """SB3 learning-rate schedule ``lr(p) = lr0 * (1 + cos(pi * (1 - p))) / 2`` of progress remaining p.
-
-    At gradient step k of K this is ``torch.optim.lr_scheduler.CosineAnnealingLR(T_max=K)`` after k
-    steps: lr0 at the start, 0 at the end. A class, not a lambda, so it pickles with the model.
-    """
-
-    def __init__(self, initial_value: float):
-        self.initial_value = float(initial_value)
-
-    def __call__(self, progress_remaining: float) -> float:
-        return self.initial_value * 0.5 * (1.0 + math.cos(math.pi * (1.0 - progress_remaining)))
-
-    def __repr__(self) -> str:
-        return f"CosineSchedule({self.initial_value})"
-
-
-def make_lr_schedule(value: float | Schedule, lr_decay: str | None) -> Schedule:
-    """The SB3 schedule (progress remaining in [0, 1] -> learning rate) for ``value`` and ``lr_decay``.
-
-    :param value: A constant learning rate, or a schedule (then used as given).
-    :param lr_decay: ``"cosine"`` (:class:`CosineSchedule`) or None (constant).
-    """
-    if callable(value):
-        return value  # a user schedule is used as given
-    if lr_decay == "cosine":
-        return CosineSchedule(value)
-    if lr_decay is None:
-        return FloatSchedule(value)
-    raise ValueError(f"lr_decay must be 'cosine' or None, got {lr_decay!r}")

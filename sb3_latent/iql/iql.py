@@ -11,9 +11,9 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update, update_learning_rate
 
 from sb3_latent.data import OfflineData
-from sb3_latent.dqs.utils import make_lr_schedule
 from sb3_latent.iql.policies import GaussianActor, IQLPolicy, ValueNet
 from sb3_latent.offline import OfflineAlgorithm
+from sb3_latent.schedules import LR_DECAYS, make_lr_schedule
 
 
 def expectile_loss(diff: th.Tensor, expectile: float) -> th.Tensor:
@@ -80,6 +80,7 @@ class IQL(OfflineAlgorithm):
     """
 
     default_tb_log_name: ClassVar[str] = "IQL"
+    choices: ClassVar[dict[str, tuple[Any, ...]]] = {"lr_decay": LR_DECAYS}
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": IQLPolicy, "IQLPolicy": IQLPolicy}
     policy: IQLPolicy
     actor: GaussianActor
@@ -121,8 +122,7 @@ class IQL(OfflineAlgorithm):
             device=device,
             seed=seed,
         )
-        if not 0.0 < expectile < 1.0:
-            raise ValueError(f"expectile must be in (0, 1), got {expectile}")
+        self.check_arguments(lr_decay=lr_decay, expectile=expectile)
         self.lr_decay = lr_decay
         self.expectile, self.temperature, self.max_weight = expectile, temperature, max_weight
         self.normalize_reward = normalize_reward
@@ -131,6 +131,14 @@ class IQL(OfflineAlgorithm):
         if _init_setup_model:
             self._setup_model()
             self.set_dataset(dataset)
+
+    @classmethod
+    def check_arguments(cls, **values: Any) -> None:
+        """:attr:`choices`, and ``expectile`` strictly inside (0, 1) (the expectile loss needs both sides)."""
+        super().check_arguments(**values)
+        expectile = values.get("expectile", 0.7)
+        if not 0.0 < expectile < 1.0:
+            raise ValueError(f"expectile must be a number in (0, 1), got {expectile}")
 
     def _setup_lr_schedule(self) -> None:
         self.lr_schedule = make_lr_schedule(self.learning_rate, self.lr_decay)  # the actor's

@@ -1,3 +1,5 @@
+"""PLAS's reference update: TD3 in a CVAE's latent action space, its critic on the dataset's own actions."""
+
 from __future__ import annotations
 
 from typing import Any, ClassVar
@@ -5,18 +7,19 @@ from typing import Any, ClassVar
 import numpy as np
 import torch as th
 from stable_baselines3 import TD3
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import polyak_update
 from torch.nn import functional as F
 
+from sb3_latent.data import OfflineData
+from sb3_latent.offline import OfflineAlgorithm
 from sb3_latent.plas.buffers import LatentReplayBuffer
 from sb3_latent.plas.policies import DecodingCritic, LatentTD3Policy
+from sb3_latent.plas.wrapper import LatentActionWrapper, find_latent_wrapper
 
 
-class PLAS(TD3):
+class PLAS(OfflineAlgorithm, TD3):
     """Policy in the Latent Action Space (PLAS), the reference algorithm.
 
     Paper: Zhou, Bajracharya, Held, CoRL 2020, https://arxiv.org/abs/2011.07213
@@ -32,40 +35,35 @@ class PLAS(TD3):
     - the twin target mixes min and max: ``lmbda * min(Q1', Q2') + (1 - lmbda) * max(Q1', Q2')``.
 
     Usage: ``env = LatentActionWrapper(eval_env, cvae_path)``,
-    ``model = PLAS(LatentTD3Policy, env, policy_kwargs=env.policy_kwargs())``,
-    ``train_offline(model, env.latent_buffer(data), n_gradient_steps, eval_env=env)``.
+    ``model = PLAS(LatentTD3Policy, env, dataset=data, policy_kwargs=env.policy_kwargs())``,
+    ``model.learn(n_gradient_steps)`` (or ``train_offline(model, env.latent_buffer(data), n)``).
 
     Defaults are the reference's: no target policy noise, policy delay 1, batch 100, tau 0.005,
     critic lr 1e-3 (``learning_rate``) and actor lr 1e-4 (``policy_kwargs["actor_lr_scale"]=0.1``).
 
     :param policy: The policy model (:class:`LatentTD3Policy` with its decoding critic).
     :param env: The environment, a :class:`LatentActionWrapper` (its spaces define the model).
+    :param dataset: The :class:`~sb3_latent.data.OfflineData` ``learn()`` trains on, encoded by
+        ``env.latent_buffer``. Not saved.
     :param learning_rate: Critic learning rate (the actor's is ``actor_lr_scale`` times it).
-    :param buffer_size: Size of the replay buffer (unused offline: ``train_offline`` replaces it).
-    :param learning_starts: Steps collected before learning starts (online use only).
     :param batch_size: Minibatch size for each gradient update.
     :param tau: The soft update coefficient ("Polyak update", between 0 and 1).
     :param gamma: The discount factor.
-    :param train_freq: Update the model every ``train_freq`` steps (online use only).
-    :param gradient_steps: Gradient steps after each rollout (online use only).
     :param lmbda: Weight of the min in the twin target (lambda in the paper; 0.75, 1.0 is TD3's min).
-    :param action_noise: Exploration noise (online use only).
-    :param replay_buffer_class: Replay buffer class to use.
-    :param replay_buffer_kwargs: Keyword arguments for the replay buffer.
-    :param optimize_memory_usage: Memory efficient replay buffer variant.
-    :param n_steps: n-step returns (with the NStepReplayBuffer).
     :param policy_delay: Actor and target updates every ``policy_delay`` critic updates (1: every step).
     :param target_policy_noise: Std of the noise on the target latent action (0: none, as in the reference).
     :param target_noise_clip: Limit for the absolute value of that noise.
-    :param stats_window_size: Window size for the rollout logging.
-    :param tensorboard_log: The log location for tensorboard (if None, no logging).
     :param policy_kwargs: Arguments for the policy: at least ``{"cvae": path}`` (``env.policy_kwargs()``).
+    :param tensorboard_log: The log location for tensorboard (if None, no logging).
     :param verbose: Verbosity level: 0 none, 1 info, 2 debug.
     :param seed: Seed for the pseudo random generators.
     :param device: Device (cpu, cuda, ...) on which the code should be run.
     :param _init_setup_model: Whether or not to build the network at the creation of the instance.
+    :param kwargs: TD3's other arguments (``stats_window_size``; ``buffer_size``, ``learning_starts``,
+        ``train_freq``, ``action_noise``... for online use), over :data:`~sb3_latent.offline.OFFLINE_DEFAULTS`.
     """
 
+    default_tb_log_name: ClassVar[str] = "PLAS"
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
         "MlpPolicy": LatentTD3Policy,
         "LatentTD3Policy": LatentTD3Policy,
@@ -76,61 +74,64 @@ class PLAS(TD3):
 
     def __init__(
         self,
-        policy: str | type[LatentTD3Policy],
-        env: GymEnv | str,
+        policy: str | type[LatentTD3Policy] = "LatentTD3Policy",
+        env: GymEnv | str | None = None,
+        dataset: OfflineData | None = None,
         learning_rate: float | Schedule = 1e-3,
-        buffer_size: int = 1_000_000,
-        learning_starts: int = 100,
         batch_size: int = 100,
         tau: float = 0.005,
         gamma: float = 0.99,
-        train_freq: int | tuple[int, str] = 1,
-        gradient_steps: int = 1,
         lmbda: float = 0.75,
-        action_noise: ActionNoise | None = None,
-        replay_buffer_class: type[ReplayBuffer] | None = None,
-        replay_buffer_kwargs: dict[str, Any] | None = None,
-        optimize_memory_usage: bool = False,
-        n_steps: int = 1,
         policy_delay: int = 1,
         target_policy_noise: float = 0.0,
         target_noise_clip: float = 0.5,
-        stats_window_size: int = 100,
-        tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
+        tensorboard_log: str | None = None,
         verbose: int = 0,
         seed: int | None = None,
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
+        **kwargs: Any,
     ):
-        self.lmbda = lmbda
         super().__init__(
             policy,
             env,
             learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau,
-            gamma,
-            train_freq,
-            gradient_steps,
-            action_noise=action_noise,
-            replay_buffer_class=replay_buffer_class,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage,
-            n_steps=n_steps,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
             policy_delay=policy_delay,
             target_policy_noise=target_policy_noise,
             target_noise_clip=target_noise_clip,
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
             policy_kwargs=policy_kwargs,
+            tensorboard_log=tensorboard_log,
             verbose=verbose,
             seed=seed,
             device=device,
-            _init_setup_model=_init_setup_model,
+            **kwargs,
         )
+        self.lmbda = lmbda
+        if _init_setup_model:
+            self._setup_model()
+            self.set_dataset(dataset)
+
+    def set_dataset(self, dataset: OfflineData | None) -> None:
+        """Attach the data ``learn()`` trains on; its actions are the env's, the model's are latents."""
+        if dataset is not None:
+            dataset.check_spaces(self.observation_space, self._latent_wrapper().env.action_space, what="model")
+        self.dataset = dataset
+
+    def _latent_wrapper(self) -> LatentActionWrapper:
+        wrapper = find_latent_wrapper(self.env)
+        if wrapper is None:
+            raise ValueError(
+                "PLAS acts in a LatentActionWrapper: build or load it with env=LatentActionWrapper(env, cvae)."
+            )
+        return wrapper
+
+    def _training_data(self) -> LatentReplayBuffer:
+        assert self.dataset is not None
+        return self._latent_wrapper().latent_buffer(self.dataset, device=self.device)
 
     def _setup_model(self) -> None:
         super()._setup_model()

@@ -80,16 +80,10 @@ class TD3BC(OfflineAlgorithm, TD3):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        self.alpha = alpha
-        # TD3's constructor, with what OfflineAlgorithm fixes offline (a one-transition buffer the
-        # dataset's replaces, no warm-up); OfflineAlgorithm.__init__ would pass TD3 arguments it lacks.
-        TD3.__init__(
-            self,
+        super().__init__(
             policy,
-            env,  # type: ignore[arg-type]
+            env,
             learning_rate,
-            buffer_size=1,
-            learning_starts=0,
             batch_size=batch_size,
             tau=tau,
             gamma=gamma,
@@ -101,9 +95,10 @@ class TD3BC(OfflineAlgorithm, TD3):
             verbose=verbose,
             seed=seed,
             device=device,
-            _init_setup_model=_init_setup_model,
         )
+        self.alpha = alpha
         if _init_setup_model:
+            self._setup_model()
             self.set_dataset(dataset)
 
     def actor_loss(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, th.Tensor, th.Tensor]:

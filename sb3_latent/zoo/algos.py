@@ -30,8 +30,10 @@ import gymnasium as gym
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_latent.data import OfflineData
+from sb3_latent.offline import OFFLINE_DEFAULTS
 from sb3_latent.plas.agent import CVAE_FILE
 from sb3_latent.zoo.keys import COMMON_KEYS, DATA_KEYS, HARMLESS_VALUES, PLAS_KEYS, REJECTED_KEYS
+from sb3_latent.zoo.rules import choice
 from sb3_latent.zoo.validation import (
     AUTO_REWARD_SCALE,
     RULES,
@@ -39,6 +41,7 @@ from sb3_latent.zoo.validation import (
     building,
     check_combinations,
     check_values,
+    check_with_algorithm,
     policy_rule,
 )
 
@@ -97,6 +100,10 @@ class Algo:
     normalizes_itself: bool = False
     #: keys that pick the model class, so are checked before its keys are known
     selecting_keys: tuple[str, ...] = ()
+    #: rules of keys new to this algorithm, beside the shared :data:`~sb3_latent.zoo.validation.RULES`
+    own_rules: dict[str, Rule] = {}
+    #: hyperparameters that make the model small and quick: what the contract tests build it with
+    small: dict[str, Any] = {}
 
     def model_class(self, hyperparams: dict[str, Any]) -> type[OffPolicyAlgorithm]:
         raise NotImplementedError
@@ -120,11 +127,18 @@ class Algo:
         return tuple(getattr(self.model_class(hyperparams), "policy_aliases", {}))
 
     def rules(self, hyperparams: dict[str, Any]) -> dict[str, Rule]:
-        """Key -> what it accepts (:data:`sb3_latent.zoo.validation.RULES`, ``policy`` narrowed to this algorithm)."""
-        rules = dict(RULES, policy=policy_rule(self.policy_names(hyperparams)))
+        """Key -> what it accepts: :data:`~sb3_latent.zoo.validation.RULES` and :attr:`own_rules`, ``policy``
+        narrowed to this algorithm, each of the model class's ``choices`` as the class lists them."""
+        cls = self.model_class(hyperparams)
+        rules = dict(RULES, **self.own_rules, policy=policy_rule(self.policy_names(hyperparams)))
+        rules.update({key: choice(*options) for key, options in getattr(cls, "choices", {}).items()})
         if self.normalizes_itself:
             rules["reward_scale"] = AUTO_REWARD_SCALE
         return rules
+
+    def contract_settings(self) -> dict[str, dict[str, Any]]:
+        """Contract-test row name -> the hyperparameters of that row (one row per setting of :attr:`selecting_keys`)."""
+        return {self.name: dict(self.small)}
 
     def check(self, hyperparams: dict[str, Any], source: dict[str, str] | None = None) -> dict[str, Any]:
         """Validate raw hyperparameters (keys and values, before anything is built or trained).
@@ -136,11 +150,13 @@ class Algo:
         from sb3_latent.zoo.config import check_keys
 
         hp = {k: v for k, v in hyperparams.items() if not (k in HARMLESS_VALUES and v in HARMLESS_VALUES[k])}
-        check_values(self.name, {k: hp[k] for k in self.selecting_keys if k in hp}, RULES, source=source)
+        selecting = {k: hp[k] for k in self.selecting_keys if k in hp}
+        check_values(self.name, selecting, {**RULES, **self.own_rules}, source=source)
         valid = self.valid_keys(hp)
         check_keys(hp, valid, REJECTED_KEYS, self.name, source)
         hp, parsed = check_values(self.name, hp, self.rules(hp), valid, source)
         check_combinations(self.name, parsed, valid, source)
+        check_with_algorithm(self.name, self.model_class(hp), parsed, valid, source)
         return hp
 
     # -- building ---------------------------------------------------------------------------------
@@ -217,6 +233,8 @@ class Algo:
 class SB3Algo(Algo):
     """A stock SB3 / sb3-contrib off-policy algorithm, trained offline as it is."""
 
+    small = {"batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}}
+
     def __init__(self, name: str, module: str, class_name: str, summary: str = ""):
         self.name, self.module, self.class_name = name, module, class_name
         self.summary = summary or f"{module}.{class_name} trained offline as it is"
@@ -225,12 +243,23 @@ class SB3Algo(Algo):
         return getattr(importlib.import_module(self.module), self.class_name)
 
     def fixed_kwargs(self) -> dict[str, Any]:
-        # buffer_size=1: nothing dataset-sized at construction nor at load() (the dataset's buffer replaces it)
-        return {"buffer_size": 1, "learning_starts": 0}
+        return dict(OFFLINE_DEFAULTS)
 
 
-class OfflineAlgo(Algo):
-    """One of our own algorithms (BC, DQS and presets): the dataset is attached with ``set_dataset``."""
+class PackageAlgo(Algo):
+    """An algorithm package of ours (``sb3_latent.bc``, ``sb3_latent.dqs``...): its class, an
+    :class:`~sb3_latent.offline.OfflineAlgorithm`, gets the dataset with ``set_dataset``.
+
+    :param name: the ``--algo`` name (and ``zoo_configs/<name>.yml``).
+    :param module: the package, imported when the algorithm is used.
+    :param class_name: the algorithm class in it.
+    :param summary: one line for ``--help`` and the docs.
+    :param default_policy: the ``policy`` key's default (one of the class's ``policy_aliases``).
+    :param normalizes_itself: the class z-scores observations and scales rewards from the dataset
+        itself (no ``normalize_observations`` / ``reward_shift`` keys of the runner's).
+    :param own_rules: rules of the keys no other algorithm has (see :attr:`Algo.own_rules`).
+    :param small: hyperparameters of a small, quick model (the contract tests').
+    """
 
     def __init__(
         self,
@@ -240,9 +269,12 @@ class OfflineAlgo(Algo):
         summary: str,
         default_policy: str = "MlpPolicy",
         normalizes_itself: bool = False,
+        own_rules: dict[str, Rule] | None = None,
+        small: dict[str, Any] | None = None,
     ):
         self.name, self.module, self.class_name, self.summary = name, module, class_name, summary
         self.default_policy, self.normalizes_itself = default_policy, normalizes_itself
+        self.own_rules, self.small = dict(own_rules or {}), dict(small or {})
 
     def model_class(self, hyperparams: dict[str, Any]) -> type[OffPolicyAlgorithm]:
         return getattr(importlib.import_module(self.module), self.class_name)
@@ -259,19 +291,33 @@ class OfflineAlgo(Algo):
         return data
 
 
+#: the former name of :class:`PackageAlgo`, easy to confuse with the base class ``OfflineAlgorithm``
+OfflineAlgo = PackageAlgo
+
+
 class PLASAlgo(Algo):
     """PLAS: the zoo's keys mapped to :func:`sb3_latent.plas.make_plas` (the CVAE cached per dataset and settings)."""
 
     default_policy = "LatentTD3Policy"
     selecting_keys = ("variant",)
 
-    def __init__(self, name: str, perturbation: bool, summary: str):
+    def __init__(self, name: str, perturbation: bool, summary: str, small: dict[str, Any] | None = None):
+        from sb3_latent.plas.pipeline import VARIANTS
+
         self.name, self.perturbation, self.summary = name, perturbation, summary
+        self.variants = VARIANTS
+        self.own_rules = {"variant": choice(*VARIANTS)}
+        self.small = dict(small or {})
 
     def model_class(self, hyperparams: dict[str, Any]) -> type[OffPolicyAlgorithm]:
         from sb3_latent.plas.pipeline import plas_class
 
         return plas_class(hyperparams.get("variant", PLAS_KEYS["variant"]))
+
+    def contract_settings(self) -> dict[str, dict[str, Any]]:
+        if self.perturbation:
+            return {self.name: dict(self.small)}
+        return {f"{self.name}_{variant}": {**self.small, "variant": variant} for variant in self.variants}
 
     def policy_names(self, hyperparams: dict[str, Any]) -> tuple[str, ...]:
         return ("LatentTD3Policy", "MlpPolicy")  # make_plas maps both to LatentTD3Policy

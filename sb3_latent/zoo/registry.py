@@ -10,42 +10,47 @@ import importlib
 
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from sb3_latent.zoo.algos import Algo, OfflineAlgo, PLASAlgo, SB3Algo
+from sb3_latent.zoo.algos import Algo, PackageAlgo, PLASAlgo, SB3Algo
 from sb3_latent.zoo.config import ConfigError
 
-ALGOS: dict[str, Algo] = {
-    "plas": PLASAlgo("plas", False, "PLAS: CVAE, then TD3 in its latent action space (Zhou et al. 2020)"),
-    "plas_p": PLASAlgo(
-        "plas_p", True, "PLAS with the perturbation layer (|delta| <= phi on the decoded action)"
-    ),
-    "dqs": OfflineAlgo(
-        "dqs", "sb3_latent.dqs", "DQS", "Diffusion-Q Synergy (Li et al. 2025)", "DiffusionPolicy", True
-    ),
-    "diffusion_ql": OfflineAlgo(
-        "diffusion_ql",
-        "sb3_latent.dqs",
-        "DiffusionQL",
-        "Diffusion-QL (Wang et al. 2023)",
-        "DiffusionPolicy",
-        True,
-    ),
-    "diffusion_bc": OfflineAlgo(
-        "diffusion_bc",
-        "sb3_latent.dqs",
-        "DiffusionBC",
-        "Diffusion-BC (DQS without Q guidance)",
-        "DiffusionPolicy",
-        True,
-    ),
-    "bc": OfflineAlgo("bc", "sb3_latent.bc", "BC", "behaviour cloning"),
-    "td3": SB3Algo(
-        "td3", "stable_baselines3", "TD3", "plain stock TD3 trained offline (the failure baseline)"
-    ),
-    "td3bc": OfflineAlgo(
-        "td3bc", "sb3_latent.td3bc", "TD3BC", "TD3+BC: TD3 plus a behaviour-cloning term (Fujimoto & Gu 2021)"
-    ),
-    "iql": OfflineAlgo("iql", "sb3_latent.iql", "IQL", "Implicit Q-Learning (Kostrikov, Nair & Levine 2022)"),
+#: small networks and batches, for the contract tests (``Algo.small``)
+_SMALL_MLP = {"batch_size": 32, "policy_kwargs": {"net_arch": [32, 32]}}
+_SMALL_DIFFUSION = {
+    "batch_size": 32,
+    "policy_kwargs": {"net_arch": [32, 32], "critic_net_arch": [32, 32]},
+    "n_action_candidates": 4,
 }
+_SMALL_PLAS = {**_SMALL_MLP, "cvae_n_timesteps": 100, "cvae_hidden_sizes": [32, 32], "cvae_batch_size": 32}
+
+#: our algorithms and the SB3 ones with a bundled config, in ``--help`` order. One entry per
+#: algorithm: the CLI, the config checks, the validation rules and the contract tests read it.
+ALGOS: dict[str, Algo] = {
+    "plas": PLASAlgo("plas", False, "PLAS: CVAE, then TD3 in its latent action space (Zhou et al. 2020)", _SMALL_PLAS),
+    "plas_p": PLASAlgo(
+        "plas_p", True, "PLAS with the perturbation layer (|delta| <= phi on the decoded action)", _SMALL_PLAS
+    ),
+    "dqs": PackageAlgo(
+        "dqs", "sb3_latent.dqs", "DQS", "Diffusion-Q Synergy (Li et al. 2025)", "DiffusionPolicy", True,
+        small=_SMALL_DIFFUSION,
+    ),
+    "diffusion_ql": PackageAlgo(
+        "diffusion_ql", "sb3_latent.dqs", "DiffusionQL", "Diffusion-QL (Wang et al. 2023)", "DiffusionPolicy", True,
+        small=_SMALL_DIFFUSION,
+    ),
+    "diffusion_bc": PackageAlgo(
+        "diffusion_bc", "sb3_latent.dqs", "DiffusionBC", "Diffusion-BC (DQS without Q guidance)", "DiffusionPolicy",
+        True, small=_SMALL_DIFFUSION,
+    ),
+    "bc": PackageAlgo("bc", "sb3_latent.bc", "BC", "behaviour cloning", small=_SMALL_MLP),
+    "td3": SB3Algo("td3", "stable_baselines3", "TD3", "plain stock TD3 trained offline (the failure baseline)"),
+    "td3bc": PackageAlgo(
+        "td3bc", "sb3_latent.td3bc", "TD3BC", "TD3+BC: TD3 plus a behaviour-cloning term (Fujimoto & Gu 2021)",
+        small=_SMALL_MLP,
+    ),
+    "iql": PackageAlgo(
+        "iql", "sb3_latent.iql", "IQL", "Implicit Q-Learning (Kostrikov, Nair & Levine 2022)", small=_SMALL_MLP
+    ),
+}  # fmt: skip
 #: SB3 / sb3-contrib names accepted besides ALGOS (off-policy, Box actions)
 SB3_MODULES = ("stable_baselines3", "sb3_contrib")
 
@@ -72,6 +77,12 @@ def algo_names() -> list[str]:
     """Every accepted ``--algo`` value."""
     extra = [n for n in _sb3_off_policy() if n not in ALGOS and n not in DISCRETE_ONLY]
     return [*ALGOS, *sorted(extra)]
+
+
+def algo_help() -> str:
+    """``--algo``'s help: every registered name with its summary, then the SB3 names accepted."""
+    ours = "; ".join(f"{name} ({algo.summary})" for name, algo in ALGOS.items())
+    return f"{ours}; or any other SB3 / sb3-contrib off-policy algorithm by its SB3 name (sac, ddpg, tqc, crossq)"
 
 
 def get_algo(name: str) -> Algo:

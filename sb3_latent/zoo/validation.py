@@ -8,8 +8,10 @@ command with a :class:`~sb3_latent.zoo.config.ConfigError` like::
 
     dqs: n_diffusion_steps must be a positive integer, got -1 (from --hyperparams; default 5).
 
-What a rule cannot see (an unknown ``policy_kwargs`` entry, a value a constructor rejects for its
-own reasons) is caught by :func:`building`, which turns the constructor's ``ValueError`` /
+Our algorithms check their own choices and values wrong together (their class's ``choices`` and
+``check_arguments``, the constructor's checks): :func:`check_with_algorithm` asks them, so the
+command line and the constructor say the same. What a rule cannot see (an unknown
+``policy_kwargs`` entry, a value a constructor rejects for its own reasons) is caught by :func:`building`, which turns the constructor's ``ValueError`` /
 ``TypeError`` / ``AssertionError`` into a ``ConfigError`` naming the keys the error mentions.
 :mod:`sb3_latent.zoo.rules` holds the rule types. :func:`check_device` is ``--device``'s check: a device torch cannot use on this machine is an error,
 not a silent fall-back to the CPU.
@@ -29,10 +31,6 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 from sb3_latent.data.errors import DatasetError
-from sb3_latent.dqs.dqs import Q_GUIDANCES, TARGET_UPDATES
-from sb3_latent.dqs.policies import CANDIDATE_SELECTIONS
-from sb3_latent.models.diffusion import SCHEDULES
-from sb3_latent.plas.pipeline import VARIANTS as PLAS_VARIANTS
 from sb3_latent.zoo.config import ConfigError, parse_value
 from sb3_latent.zoo.rules import (
     FLAG,
@@ -49,6 +47,7 @@ from sb3_latent.zoo.rules import (
     Invalid,
     Keyed,
     Number,
+    Predicate,
     Rule,
     Sizes,
     choice,
@@ -74,6 +73,10 @@ POLICY_KWARGS_RULES: dict[str, Rule] = {
     "dropout_rate": nullable(Number(low=0, high=1, high_open=True)),
 }
 
+#: a key whose values the algorithm lists itself (its class's ``choices``, or its registry entry's
+#: ``rules``): ``Algo.rules`` puts that list in; the constructor raises for anything else
+ALGORITHM_CHOICE = Predicate("one of the values the algorithm accepts", lambda v: True)
+
 #: key -> what it accepts, for every key of every ``--algo`` (``policy`` is narrowed per algorithm)
 RULES: dict[str, Rule] = {
     # the runner's keys (zoo/keys.py)
@@ -98,7 +101,7 @@ RULES: dict[str, Rule] = {
     "target_update_interval": POSITIVE_INT,
     "top_quantiles_to_drop_per_net": NON_NEGATIVE_INT,
     # PLAS, PLAS+P (zoo/keys.py PLAS_KEYS, phi) and the reference update (lmbda)
-    "variant": choice(*PLAS_VARIANTS),
+    "variant": ALGORITHM_CHOICE,
     "cvae_n_timesteps": NON_NEGATIVE_INT,
     "cvae_batch_size": POSITIVE_INT,
     "cvae_learning_rate": POSITIVE,
@@ -111,16 +114,16 @@ RULES: dict[str, Rule] = {
     "lmbda": UNIT,
     # DQS, Diffusion-QL, Diffusion-BC
     "critic_learning_rate": nullable(LEARNING_RATE),
-    "lr_decay": choice("cosine", None),
+    "lr_decay": ALGORITHM_CHOICE,
     "n_diffusion_steps": POSITIVE_INT,
-    "schedule": choice(*SCHEDULES),
+    "schedule": ALGORITHM_CHOICE,
     "n_action_candidates": POSITIVE_INT,
-    "candidate_selection": choice(*CANDIDATE_SELECTIONS),
+    "candidate_selection": ALGORITHM_CHOICE,
     "selection_temperature": POSITIVE,
     "action_noise_scale": NON_NEGATIVE,
     "act_with_ema": FLAG,
     "eta": NON_NEGATIVE,
-    "q_guidance": choice(*Q_GUIDANCES),
+    "q_guidance": ALGORITHM_CHOICE,
     "late_fraction": UNIT,
     "late_final_step": nullable(FLAG),
     "max_q_backup": FLAG,
@@ -130,7 +133,7 @@ RULES: dict[str, Rule] = {
     "ema_decay": UNIT,
     "ema_start": NON_NEGATIVE_INT,
     "ema_interval": POSITIVE_INT,
-    "target_update": choice(*TARGET_UPDATES, None),
+    "target_update": ALGORITHM_CHOICE,
     "weight_decay": NON_NEGATIVE,
     "q_divergence_bound": nullable(POSITIVE),
     # TD3+BC, IQL
@@ -202,18 +205,6 @@ def check_values(
 Combination = Callable[[Mapping[str, Any]], "tuple[tuple[str, ...], str] | None"]
 
 
-def _late_level(v: Mapping[str, Any]) -> tuple[tuple[str, ...], str] | None:
-    if v.get("q_guidance") != "late_as_published" or "late_fraction" not in v:
-        return None
-    level = int(v["late_fraction"] * v["n_diffusion_steps"])
-    if level >= 1:
-        return None
-    return ("q_guidance", "late_fraction", "n_diffusion_steps"), (
-        f"q_guidance='late_as_published' needs int(late_fraction * n_diffusion_steps) >= 1, got "
-        f"int({v['late_fraction']:g} * {v['n_diffusion_steps']}) = {level}: raise late_fraction or n_diffusion_steps"
-    )
-
-
 def _quantiles_left(v: Mapping[str, Any]) -> tuple[tuple[str, ...], str] | None:
     if "top_quantiles_to_drop_per_net" not in v:
         return None
@@ -227,8 +218,9 @@ def _quantiles_left(v: Mapping[str, Any]) -> tuple[tuple[str, ...], str] | None:
     )
 
 
-#: checks of values that are only wrong together: values (defaults filled) -> (keys, message) or None
-COMBINATIONS: tuple[Combination, ...] = (_late_level, _quantiles_left)
+#: checks of values that are only wrong together, for SB3's algorithms: values (defaults filled) ->
+#: (keys, message) or None. Ours check theirs in ``check_arguments`` (:func:`check_with_algorithm`).
+COMBINATIONS: tuple[Combination, ...] = (_quantiles_left,)
 
 
 def check_combinations(
@@ -243,6 +235,28 @@ def check_combinations(
             where = _where(keys, source)
             note = f" (from {', '.join(where)})" if where else ""
             raise ConfigError(f"{algo}: {message}{note}.")
+
+
+def check_with_algorithm(
+    algo: str,
+    model_class: type,
+    parsed: Mapping[str, Any],
+    defaults: Mapping[str, Any],
+    source: Mapping[str, str] | None = None,
+) -> None:
+    """Ask the algorithm: its ``check_arguments`` (every constructor argument, defaults filled) raises
+    ``ValueError`` with the message its constructor would; that message becomes a :class:`ConfigError`
+    saying where the keys it names came from. SB3's classes have no ``check_arguments``: nothing to ask."""
+    check = getattr(model_class, "check_arguments", None)
+    if check is None:
+        return
+    try:
+        check(**{**defaults, **parsed})
+    except ValueError as exc:
+        text = " ".join(str(exc).split())
+        where = _where(_named_keys(text, parsed), source)
+        note = f" (from {', '.join(where)})" if where else ""
+        raise ConfigError(f"{algo}: {text}{note}.") from None
 
 
 def _named_keys(text: str, hyperparams: Mapping[str, Any]) -> list[str]:
