@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 import tempfile
+from pathlib import Path
+from typing import Any
 
 # Tiny test networks run fastest on one thread, and spinning OpenMP threads stall each other
 # when the machine is shared; set before torch starts its thread pool.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+import gymnasium as gym  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
 
@@ -85,3 +89,64 @@ def dict_id(minari_root):
     from sb3_latent.collect import BehaviourPolicy
 
     return _record("test/dictpoint/random-v0", "sb3_latent_test/DictPoint-v0", [BehaviourPolicy.random(200)])
+
+
+# -- the contract rows, read from the --algo registry (tests/test_contract.py, tests/test_registry.py) ----------
+#: SB3's algorithms trained offline as they are, by their SB3 name, beside the registry's entries
+SB3_ROWS = ("sac", "ddpg")
+
+
+class StepCounter(gym.Wrapper):
+    """Counts ``step`` calls: offline training makes none."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.steps = 0
+
+    def step(self, action):
+        self.steps += 1
+        return super().step(action)
+
+
+@dataclasses.dataclass
+class Built:
+    """A model ready to train, as the registry builds it."""
+
+    model: Any  # an SB3 OffPolicyAlgorithm
+    env: gym.Env  # the env it acts in (PLAS: the latent wrapper)
+    buffer: Any  # what train_offline trains it on
+
+
+def contract_rows(names: list[str] | None = None) -> dict[str, tuple[str, dict[str, Any]]]:
+    """Row name -> (``--algo`` name, hyperparameters): every registry entry's ``contract_settings``."""
+    from sb3_latent.zoo.registry import ALGOS, get_algo
+
+    rows: dict[str, tuple[str, dict[str, Any]]] = {}
+    for algo in names if names is not None else [*ALGOS, *SB3_ROWS]:
+        for row, hyperparams in get_algo(algo).contract_settings().items():
+            rows[row] = (algo, hyperparams)
+    return rows
+
+
+def build_row(row: str, data: Any, env: gym.Env, seed: int, folder: Path) -> Built:
+    """Contract row ``row``'s model on ``env``, built by its registry entry (PLAS's CVAE cached in ``folder``)."""
+    from sb3_latent.zoo.config import parse_value
+    from sb3_latent.zoo.registry import get_algo
+
+    algo, hyperparams = contract_rows()[row]
+    spec = get_algo(algo)
+    parsed = {k: parse_value(k, v) for k, v in spec.check(dict(hyperparams)).items()}
+    run_dir = folder / f"{row}-{seed}-{len(list(folder.iterdir()))}"
+    run_dir.mkdir()
+    built = spec.build(parsed, data, env, device="cpu", seed=seed, run_dir=run_dir, cache_dir=folder / "cvae_cache")
+    return Built(built.model, built.eval_env, built.train_data)
+
+
+def learners(model) -> list[str]:
+    """The policy modules training changes: the actor, the critic where the model trains one, the value net."""
+    names = ["actor"]
+    if getattr(model.policy, "critic", None) is not None and getattr(model, "trains_critic", True):
+        names.append("critic")
+    if getattr(model.policy, "value", None) is not None:
+        names.append("value")
+    return names

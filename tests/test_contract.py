@@ -1,12 +1,15 @@
 """The contract every algorithm meets (sb3-contrib style): one parametrized test per promise.
 
-``ALGORITHMS`` holds one builder per algorithm, ``(data, env, seed, cvae) -> (model, env, buffer)``
-(the shape of :func:`sb3_latent.plas.make_plas`'s result). Each model is built on ``env``, a
+The rows are read from the ``--algo`` registry (:data:`sb3_latent.zoo.registry.ALGOS`) by
+``tests.conftest.contract_rows``: one per entry, one per PLAS variant (``Algo.contract_settings``),
+plus SB3's SAC and DDPG trained offline as they are. Each model is built by its registry entry (``Algo.build``, as ``sb3-latent train``
+builds it) with the entry's small hyperparameters (``Algo.small``), on ``env``, a
 :class:`StepCounter` around ``data.make_env()``, and trained with ``train_offline`` for ``STEPS``
 gradient steps on a small dataset. Every algorithm then:
 
-1. learns: every trainable parameter of its actor (and critic, where it has one) changed, the
-   frozen parts (PLAS's CVAE decoder) did not, and ``num_timesteps`` counts the gradient steps;
+1. learns: every trainable parameter of its actor (and critic and value net, where it trains
+   them) changed, the frozen ones (PLAS's CVAE decoder) did not, and ``num_timesteps`` counts
+   the gradient steps;
 2. never steps the env while training offline (SB3 may reset it);
 3. reproduces a seeded run exactly (parameters and predictions); another seed gives other
    parameters.
@@ -22,12 +25,11 @@ which maps raw observations to raw env actions and does not learn. Every predict
 8. trains on a dataset of Dict observations and acts on the env's own Dict observations
    (flattened by ``data.make_env()`` for a model, as they come for the loaded agent).
 
-A new algorithm gets all of them by adding one entry to ``ALGORITHMS``.
+A new algorithm gets all of them from its registry entry.
 """
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
@@ -38,133 +40,17 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
-from stable_baselines3 import DDPG, SAC, TD3
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_latent.data as sd
 from sb3_latent import train_offline
-from sb3_latent.bc import BC
 from sb3_latent.data import OfflineData
-from sb3_latent.dqs import DQS, DiffusionBC, DiffusionQL
-from sb3_latent.iql import IQL
-from sb3_latent.plas import PLASAgent, load_plas_agent, make_plas, save_plas_agent
-from sb3_latent.plas.cvae_training import train_cvae
-from sb3_latent.td3bc import TD3BC
+from sb3_latent.plas import PLASAgent, load_plas_agent, save_plas_agent
+from tests.conftest import Built, StepCounter, build_row, contract_rows, learners
 
-SMALL = [32, 32]
-BATCH = 32
 STEPS = 16
 SEED = 0
-
-
-class StepCounter(gym.Wrapper):
-    """Counts ``step`` calls: offline training makes none."""
-
-    def __init__(self, env: gym.Env):
-        super().__init__(env)
-        self.steps = 0
-
-    def step(self, action):
-        self.steps += 1
-        return super().step(action)
-
-
-@dataclasses.dataclass
-class Built:
-    """A model ready to train: what ``make_plas`` returns, for every algorithm."""
-
-    model: Any  # an SB3 OffPolicyAlgorithm
-    env: gym.Env  # the env it acts in (PLAS: the latent wrapper)
-    buffer: Any  # what train_offline trains it on
-
-
-Builder = Callable[[OfflineData, gym.Env, int, Callable[[OfflineData], str]], Built]
-
-
-def _sb3(cls: type) -> Builder:
-    def build(data, env, seed, cvae):
-        model = cls(
-            "MlpPolicy",
-            env,
-            buffer_size=1,
-            learning_starts=0,
-            batch_size=BATCH,
-            seed=seed,
-            device="cpu",
-            policy_kwargs=data.normalization_policy_kwargs(net_arch=SMALL),
-        )
-        return Built(model, env, data)
-
-    return build
-
-
-def _offline(cls: type, policy: str = "MlpPolicy", policy_kwargs: dict | None = None, **kwargs: Any) -> Builder:
-    """One of our OfflineAlgorithm subclasses, given the dataset; by default observations z-scored by the policy."""
-
-    def build(data, env, seed, cvae):
-        model = cls(
-            policy,
-            env,
-            dataset=data,
-            batch_size=BATCH,
-            seed=seed,
-            device="cpu",
-            policy_kwargs=copy.deepcopy(policy_kwargs) or data.normalization_policy_kwargs(net_arch=SMALL),
-            **kwargs,
-        )
-        return Built(model, env, data)
-
-    return build
-
-
-#: DQS and its presets z-score observations themselves
-DIFFUSION = dict(
-    policy="DiffusionPolicy", policy_kwargs=dict(net_arch=SMALL, critic_net_arch=SMALL), n_action_candidates=4
-)
-
-
-def _plas(variant: str, phi: float = 0.0) -> Builder:
-    def build(data, env, seed, cvae):
-        setup = make_plas(
-            data,
-            variant=variant,
-            phi=phi,
-            cvae=cvae(data),
-            env=env,
-            seed=seed,
-            device="cpu",
-            batch_size=BATCH,
-            policy_kwargs=dict(net_arch=SMALL),
-        )
-        return Built(setup.model, setup.env, setup.buffer)
-
-    return build
-
-
-@dataclasses.dataclass(frozen=True)
-class Algo:
-    build: Builder
-    #: policy modules every trainable parameter of which training changes
-    learners: tuple[str, ...] = ("actor", "critic")
-    #: policy state_dict prefixes training leaves untouched
-    frozen: tuple[str, ...] = ()
-
-
-ALGORITHMS: dict[str, Algo] = {
-    "bc": Algo(_offline(BC), learners=("actor",)),
-    "td3bc": Algo(_offline(TD3BC)),
-    "iql": Algo(_offline(IQL), learners=("actor", "critic", "value")),
-    "td3": Algo(_sb3(TD3)),
-    "sac": Algo(_sb3(SAC)),
-    "ddpg": Algo(_sb3(DDPG)),
-    "dqs": Algo(_offline(DQS, **DIFFUSION)),
-    "diffusion_ql": Algo(_offline(DiffusionQL, **DIFFUSION)),
-    "diffusion_bc": Algo(_offline(DiffusionBC, **DIFFUSION)),
-    "plas_stock": Algo(_plas("stock"), frozen=("latent_decoder.",)),
-    "plas_reference": Algo(_plas("reference"), frozen=("latent_decoder.",)),
-    "plas_latent_critic": Algo(_plas("latent_critic")),
-    "plas_p": Algo(_plas("stock", phi=0.05), frozen=("latent_decoder.",)),
-}
+ALGORITHMS = contract_rows()
 AGENT = "plas_agent"  # the loaded artifact of the plas_stock run
 PREDICTORS = [*ALGORITHMS, AGENT]
 
@@ -185,9 +71,9 @@ def _state(model) -> dict[str, th.Tensor]:
     return {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
 
 
-def _train(name: str, data: OfflineData, seed: int, cvae) -> Run:
+def _train(name: str, data: OfflineData, seed: int, folder: Path) -> Run:
     counter = StepCounter(data.make_env())
-    built = ALGORITHMS[name].build(data, counter, seed, cvae)
+    built = build_row(name, data, counter, seed, folder)
     before = _state(built.model)
     train_offline(built.model, built.buffer, STEPS, progress_bar=False)
     return Run(built, counter, before)
@@ -212,39 +98,20 @@ def dict_data(dict_id) -> OfflineData:
 
 
 @pytest.fixture(scope="module")
-def cvae(tmp_path_factory) -> Callable[[OfflineData], str]:
-    """A tiny CVAE file per dataset, trained once for the module (PLAS builders pass it as ``cvae=``)."""
-    paths: dict[str, str] = {}
-
-    def get(data: OfflineData) -> str:
-        if data.dataset_id not in paths:
-            model = train_cvae(
-                data,
-                n_steps=100,
-                batch_size=BATCH,
-                hidden_sizes=SMALL,
-                normalize_observations=True,
-                seed=0,
-                device="cpu",
-                progress_bar=False,
-            )
-            path = tmp_path_factory.mktemp("cvae") / "cvae.safetensors"
-            model.save(path)
-            paths[data.dataset_id] = str(path)
-        return paths[data.dataset_id]
-
-    return get
+def workdir(tmp_path_factory) -> Path:
+    """Run folders of the module's builds, and the CVAE cache the PLAS rows share (one CVAE per dataset)."""
+    return tmp_path_factory.mktemp("contract")
 
 
 @pytest.fixture(scope="module")
-def runs(cvae) -> Callable[[str, OfflineData], Run]:
+def runs(workdir) -> Callable[[str, OfflineData], Run]:
     """The seed-0 run of an algorithm on a dataset, trained once for the module."""
     cache: dict[tuple[str, str], Run] = {}
 
     def get(name: str, data: OfflineData) -> Run:
         key = (name, data.dataset_id)
         if key not in cache:
-            cache[key] = _train(name, data, SEED, cvae)
+            cache[key] = _train(name, data, SEED, workdir)
         return cache[key]
 
     return get
@@ -306,18 +173,18 @@ def predictors(runs, tmp_path_factory) -> Callable[[str, OfflineData], Predictor
 # -- 1-3: learning ----------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ALGORITHMS)
 def test_learns_and_counts_gradient_steps(name, runs, pendulum):
-    run, algo = runs(name, pendulum), ALGORITHMS[name]
+    run = runs(name, pendulum)
     assert run.model.num_timesteps == STEPS
     after = _state(run.model)
-    for module in algo.learners:
+    for module in learners(run.model):
         params = [k for k, p in getattr(run.model.policy, module).named_parameters() if p.requires_grad]
         assert params, f"policy.{module} has no trainable parameters"
         unchanged = [k for k in params if th.equal(after[f"{module}.{k}"], run.before[f"{module}.{k}"])]
         assert not unchanged, f"training left policy.{module} parameters unchanged: {unchanged}"
-    for prefix in algo.frozen:
-        frozen = [k for k in after if k.startswith(prefix)]
-        assert frozen, f"no {prefix}* tensors in the policy"
-        _assert_same_tensors({k: after[k] for k in frozen}, {k: run.before[k] for k in frozen})
+    frozen = [k for k, p in run.model.policy.named_parameters() if not p.requires_grad]
+    if getattr(run.model.policy, "latent_decoder", None) is not None:
+        assert any(k.startswith("latent_decoder.") for k in frozen), "PLAS's decoder is not frozen"
+    _assert_same_tensors({k: after[k] for k in frozen}, {k: run.before[k] for k in frozen})
 
 
 @pytest.mark.parametrize("name", ALGORITHMS)
@@ -332,15 +199,15 @@ def test_offline_training_never_steps_the_env(name, runs, pendulum):
 
 
 @pytest.mark.parametrize("name", ALGORITHMS)
-def test_seeded_runs_reproduce(name, runs, cvae, pendulum):
+def test_seeded_runs_reproduce(name, runs, workdir, pendulum):
     run = runs(name, pendulum)
-    again = _train(name, pendulum, SEED, cvae)
+    again = _train(name, pendulum, SEED, workdir)
     _assert_same_tensors(_state(again.model), _state(run.model))
     obs = pendulum.observations[:32]
     np.testing.assert_array_equal(
         again.model.predict(obs, deterministic=True)[0], run.model.predict(obs, deterministic=True)[0]
     )
-    other = _train(name, pendulum, SEED + 1, cvae)
+    other = _train(name, pendulum, SEED + 1, workdir)
     after = _state(run.model)
     assert any(not th.equal(v, after[k]) for k, v in _state(other.model).items()), "the seed changes nothing"
 

@@ -14,6 +14,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_latent.data.spaces import unscale_action
+from sb3_latent.offline import OFFLINE_DEFAULTS
 from sb3_latent.plas.wrapper import LatentActionWrapper, find_latent_wrapper
 
 
@@ -55,8 +56,8 @@ def bc_as_td3(bc: Any, env: gym.Env | VecEnv, seed: int | None = None, **td3_kwa
     policy = bc.policy
     policy_kwargs = {**(bc.policy_kwargs or {}), "net_arch": list(policy.net_arch), "activation_fn": policy.activation_fn}
     kwargs = {"learning_rate": bc.learning_rate, "batch_size": bc.batch_size, **td3_kwargs}
-    td3 = TD3("MlpPolicy", env, buffer_size=1, learning_starts=0, policy_kwargs=policy_kwargs, seed=seed,
-              device=bc.device, verbose=bc.verbose, **kwargs)  # fmt: skip
+    td3 = TD3("MlpPolicy", env, **OFFLINE_DEFAULTS, policy_kwargs=policy_kwargs, seed=seed, device=bc.device,
+              verbose=bc.verbose, **kwargs)  # fmt: skip
     state = policy.actor.state_dict()
     td3.actor.load_state_dict(state)
     td3.actor_target.load_state_dict(state)

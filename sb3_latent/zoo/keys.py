@@ -49,7 +49,7 @@ COMMON_KEYS: dict[str, Any] = {
 DATA_KEYS: dict[str, Any] = {"normalize_observations": True, "reward_scale": 1.0, "reward_shift": 0.0}
 #: the PLAS stages' own keys (CVAE and latent space); plas_p adds ``phi``
 PLAS_KEYS: dict[str, Any] = {
-    "variant": "stock",  # benchmarks/README.md: within noise of "reference", and stock TD3 is preferred
+    "variant": "stock",  # SB3's own TD3; benchmarks/README.md compares it with "reference"
     "cvae_n_timesteps": 500_000,
     "cvae_batch_size": 100,
     "cvae_learning_rate": 1e-4,

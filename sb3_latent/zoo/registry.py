@@ -102,3 +102,34 @@ def get_algo(name: str) -> Algo:
     on_policy = {"ppo", "a2c", "trpo", "ars", "ppo_lstm", "recurrentppo", "maskableppo"}
     why = " (an on-policy algorithm: it cannot learn from a fixed dataset)" if key in on_policy else ""
     raise ConfigError(f"--algo {name}: unknown algorithm{why}. Accepted: {', '.join(algo_names())}.")
+
+
+def entry_problems(name: str) -> list[str]:
+    """What the registry entry ``name`` lacks, one line each (none: complete).
+
+    A complete entry has a bundled ``zoo_configs/<name>.yml`` whose every entry passes
+    ``Algo.check``, and a rule for every key it accepts (the shared ``RULES``, its own
+    ``own_rules`` or its class's ``choices``), for every setting of its selecting keys.
+    """
+    from sb3_latent.zoo.config import default_config_path, load_config_file
+    from sb3_latent.zoo.validation import ALGORITHM_CHOICE, FREE_FORM
+
+    algo, problems = get_algo(name), []
+    for setting in algo.contract_settings().values():
+        selecting = {k: setting[k] for k in algo.selecting_keys if k in setting}
+        rules = algo.rules(selecting)
+        for key in sorted(algo.valid_keys(selecting)):
+            if key not in rules and key not in FREE_FORM:
+                problems.append(f"{name}: key {key} has no rule (RULES, the entry's own_rules or the class's choices)")
+            elif rules.get(key) is ALGORITHM_CHOICE:
+                problems.append(f"{name}: key {key} is a choice its class does not list in its choices")
+    path = default_config_path(name)
+    if path is None:
+        problems.append(f"{name}: no bundled zoo_configs/{name}.yml")
+    else:
+        for entry, values in load_config_file(path).items():
+            try:
+                algo.check(dict(values), {k: f"{path.name} [{entry}]" for k in values})
+            except ConfigError as exc:
+                problems.append(str(exc))
+    return list(dict.fromkeys(problems))
