@@ -231,15 +231,7 @@ def test_iql_value_reaches_the_expectile_and_the_policy_solves_the_bandit(expect
     assert _success(model, obs) > 0.9
 
 
-# -- the zoo ------------------------------------------------------------------------------------------------
-@pytest.mark.filterwarnings("ignore:.*is out of date:DeprecationWarning")
-@pytest.mark.parametrize(
-    "algo, key", [(a, k) for a in ("td3bc", "iql") for k in load_config_file(test_zoo.CONFIG_DIR / f"{a}.yml")]
-)
-def test_every_config_entry_builds_its_model(algo, key, tmp_path):
-    test_zoo.test_every_config_entry_builds_its_model(algo, key, tmp_path)
-
-
+# -- the zoo (every config entry builds its model: tests/test_zoo.py, for every registered algorithm) -------------
 def test_config_entries_hold_the_papers_settings():
     td3bc, iql = (load_config_file(test_zoo.CONFIG_DIR / f"{a}.yml") for a in ("td3bc", "iql"))
     assert {entry["alpha"] for entry in td3bc.values()} == {2.5}

@@ -1,14 +1,4 @@
-from sb3_latent.dqs.dqs import DQS
+from sb3_latent.dqs.dqs import DQS, CriticDivergenceError, DiffusionBC, DiffusionQL
 from sb3_latent.dqs.policies import DiffusionPolicy, TwinCritic
-from sb3_latent.dqs.presets import DiffusionBC, DiffusionQL
-from sb3_latent.dqs.utils import CosineSchedule, CriticDivergenceError
 
-__all__ = [
-    "DQS",
-    "CosineSchedule",
-    "CriticDivergenceError",
-    "DiffusionBC",
-    "DiffusionPolicy",
-    "DiffusionQL",
-    "TwinCritic",
-]
+__all__ = ["DQS", "CriticDivergenceError", "DiffusionBC", "DiffusionPolicy", "DiffusionQL", "TwinCritic"]

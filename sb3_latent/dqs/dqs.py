@@ -1,4 +1,10 @@
-"""DQS: Diffusion-Q Synergy, the algorithm and its update (the presets are in :mod:`sb3_latent.dqs.presets`)."""
+"""DQS: Diffusion-Q Synergy, the algorithm and its update; Diffusion-QL and Diffusion-BC as its presets.
+
+Each preset only changes default arguments. Its positional arguments are :class:`DQS`'s
+(``policy``, ``env``, ``dataset``); every other :class:`DQS` argument can still be passed by
+keyword. The changed defaults stay in the ``__init__`` signature, where the zoo's
+``constructor_keys`` reads them (it follows ``**kwargs`` up the MRO to :class:`DQS`'s).
+"""
 
 from __future__ import annotations
 
@@ -17,6 +23,7 @@ from sb3_latent.dqs.policies import CANDIDATE_SELECTIONS, DiffusionPolicy, MlpPo
 from sb3_latent.dqs.utils import (
     Q_GUIDANCES,
     TARGET_UPDATES,
+    CriticDivergenceError,
     check_critic,
     check_late_level,
     default_q_bound,
@@ -27,6 +34,8 @@ from sb3_latent.dqs.utils import (
 from sb3_latent.models.diffusion import SCHEDULES, GaussianDiffusion, NoisePredictor
 from sb3_latent.offline import OfflineAlgorithm
 from sb3_latent.schedules import LR_DECAYS, make_lr_schedule
+
+__all__ = ["DQS", "CriticDivergenceError", "DiffusionBC", "DiffusionQL"]
 
 
 class DQS(OfflineAlgorithm):
@@ -419,3 +428,54 @@ class DQS(OfflineAlgorithm):
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "actor.optimizer", "critic.optimizer"], []
+
+
+class DiffusionQL(DQS):
+    """Diffusion-QL (Wang, Hunt, Zhou, ICLR 2023, https://arxiv.org/abs/2208.06193) as a :class:`DQS` preset.
+
+    Differs from DQS's defaults in: ``q_guidance="full"`` (backprop through the whole chain
+    from noise), ``schedule="vp"``, plain Mish critics (``critic_layer_norm=False``), Polyak
+    targets, Adam for the denoiser (``weight_decay=0``), initial acting noise 1, and, as its
+    reference code runs: a constant learning rate (``lr_decay=None``: its ``--lr_decay`` is off by
+    default, and when on it stepped a no-op schedule) and acting with the online denoiser
+    (``act_with_ema=False``: its EMA copy only draws the critic target's a'). Every :class:`DQS`
+    argument can still be passed.
+    """
+
+    def __init__(
+        self,
+        *args: Any,
+        q_guidance: str = "full",
+        schedule: str = "vp",
+        critic_layer_norm: bool = False,
+        target_update: str | None = "polyak",
+        weight_decay: float = 0.0,
+        action_noise_scale: float = 1.0,
+        lr_decay: str | None = None,
+        act_with_ema: bool = False,
+        **kwargs: Any,
+    ):
+        super().__init__(
+            *args,
+            q_guidance=q_guidance,
+            schedule=schedule,
+            critic_layer_norm=critic_layer_norm,
+            target_update=target_update,
+            weight_decay=weight_decay,
+            action_noise_scale=action_noise_scale,
+            lr_decay=lr_decay,
+            act_with_ema=act_with_ema,
+            **kwargs,
+        )
+
+
+class DiffusionBC(DQS):
+    """Diffusion-BC (DQS Table 3 ablation, eta = 0) as a :class:`DQS` preset: only the noise-prediction loss.
+
+    ``q_guidance="none"`` and one action per observation (``n_action_candidates=1``), so no critic
+    is trained. With ``n_action_candidates > 1`` the critics are trained (on the behaviour
+    policy's samples) and pick among the candidates.
+    """
+
+    def __init__(self, *args: Any, q_guidance: str = "none", n_action_candidates: int = 1, **kwargs: Any):
+        super().__init__(*args, q_guidance=q_guidance, n_action_candidates=n_action_candidates, **kwargs)

@@ -1,16 +1,17 @@
-"""The ``--algo`` registry: how each algorithm name becomes a model, its training data and its env.
+"""The kinds of ``--algo`` registry entry: how each algorithm name becomes a model, its training data and its env.
 
-Four kinds:
+The entries themselves are in :data:`sb3_latent.zoo.registry.ALGOS`. Three kinds:
 
-- SB3 off-policy algorithms by their SB3 name (``td3``, ``sac``, ``ddpg``; sb3-contrib's ``tqc``,
+- :class:`SB3Algo`, SB3 off-policy algorithms by their SB3 name (``td3``, ``sac``, ``ddpg``; sb3-contrib's ``tqc``,
   ``crossq`` when installed), trained offline as they are: observations z-scored by a features
   extractor carrying the dataset's statistics (``data.normalization_policy_kwargs``), no replay
   buffer allocated (the dataset replaces it).
-- ``bc``, ``td3bc``, ``iql``: :class:`sb3_latent.bc.BC`, :class:`sb3_latent.td3bc.TD3BC`,
-  :class:`sb3_latent.iql.IQL`, observations z-scored as for the SB3 algorithms.
-- ``dqs``, ``diffusion_ql``, ``diffusion_bc``: :class:`sb3_latent.dqs.DQS` and its presets, which
-  normalise observations and rewards themselves from the dataset (``set_dataset``).
-- ``plas``, ``plas_p``: two stages from one config. A CVAE (``cvae_*`` keys), reused from
+- :class:`PackageAlgo`, an algorithm package of ours: ``bc``, ``td3bc``, ``iql``
+  (:class:`sb3_latent.bc.BC`, :class:`sb3_latent.td3bc.TD3BC`, :class:`sb3_latent.iql.IQL`),
+  observations z-scored as for the SB3 algorithms; ``dqs``, ``diffusion_ql``, ``diffusion_bc``
+  (:class:`sb3_latent.dqs.DQS` and its presets), which normalise observations and rewards
+  themselves from the dataset (``set_dataset``).
+- :class:`PLASAlgo`, ``plas`` and ``plas_p``: two stages from one config. A CVAE (``cvae_*`` keys), reused from
   ``<cache_dir>/<hash>/`` when one was trained for the same dataset and CVAE settings, then a TD3
   acting in its latent space (:class:`~sb3_latent.plas.LatentActionWrapper`) on
   ``env.latent_buffer(data)``. ``variant`` picks the TD3: ``reference`` (the paper's update,

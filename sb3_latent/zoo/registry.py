@@ -2,6 +2,11 @@
 
 Our algorithms by name (``plas``, ``dqs``, ``td3bc``, ``iql``...), and any other SB3 / sb3-contrib
 off-policy algorithm by its lower-case class name (``sac``, ``ddpg``, ``tqc``, ``crossq``).
+
+Adding an algorithm is one package and one entry in :data:`ALGOS` (CONTRIBUTING.md): ``--algo``
+(:func:`get_algo`, :func:`algo_help`), the value checks (``Algo.check``: the shared rules, the
+entry's ``own_rules``, the class's ``choices`` and ``check_arguments``), the config check
+(:func:`entry_problems`) and the contract tests (``Algo.contract_settings``) read it.
 """
 
 from __future__ import annotations
