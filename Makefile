@@ -39,7 +39,7 @@ $(VENV)/.installed: pyproject.toml $(VENV)/.torch
 	touch $@
 
 $(VENV)/.installed-dev: pyproject.toml $(VENV)/.torch
-	$(BIN)/pip install -e ".[dev,robotics,distributed,zoo,export,parquet,peers]"
+	$(BIN)/pip install -e ".[dev,robotics,distributed,zoo,export,parquet,peers,track,optimize]"
 	$(BIN)/pip install --no-deps "d3rlpy==$(D3RLPY_VERSION)"
 	touch $@ $(VENV)/.installed
 

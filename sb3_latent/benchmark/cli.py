@@ -5,11 +5,13 @@ from __future__ import annotations
 import argparse
 import time
 from collections.abc import Mapping, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from sb3_latent import benchmark
 from sb3_latent.cli_utils import HelpFormatter, add_num_threads_argument, int_at_least, print_error
+from sb3_latent.zoo.tracking import add_track_arguments, track_argv
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -52,6 +54,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--baseline", default="td3bc", metavar="LABEL",
         help="the algorithm suite.md gives every other algorithm's probability of improvement over",
     )  # fmt: skip
+    add_track_arguments(p)  # passed on to every cell's train and finetune: one W&B run per run folder
     p.set_defaults(func=_run_benchmark)
 
 
@@ -144,9 +147,12 @@ def _run_benchmark(args: argparse.Namespace) -> int:
     from sb3_latent.zoo.config import ConfigError
 
     extra, ray_kwargs = grid_call(args)
+    extra += track_argv(args)
     try:
         specs = [AlgoSpec.parse(a) for a in args.algos]
         finetune = finetune_plan(args, specs)
+        if finetune is not None and args.track:
+            finetune = replace(finetune, args=(*finetune.args, *track_argv(args)))
         if args.report_only and finetune is not None:
             raise ValueError("--report-only reads offline grids: drop --finetune, or rerun the fine-tune grid (it skips finished cells).")
     except (ValueError, ConfigError, FinetuneError) as exc:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from sb3_latent.cli_utils import RunWatch, int_at_least, known_errors, print_error, set_num_threads
 from sb3_latent.zoo.cli import ZooHelpFormatter, add_run_flags
+from sb3_latent.zoo.tracking import add_track_arguments
 
 SETTINGS_HELP = (
     "learning_starts, train_freq, gradient_steps, batch_size, offline_fraction (e.g. 0.5: half of every batch from "
@@ -65,6 +66,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         tensorboard_help="also write tensorboard events to TENSORBOARD_DIR/finetune-ALGO/<run> (default: off)",
         resume_help="continue the latest fine-tune of RUN_DIR (or --exp-id) from its last valid checkpoint",
     )
+    add_track_arguments(p)
     p.set_defaults(func=_run_finetune)
 
 
@@ -72,6 +74,7 @@ def _run_finetune(args: argparse.Namespace) -> int:
     from sb3_latent.finetune.run import FinetuneArgs, finetune_run
     from sb3_latent.finetune.settings import FinetuneError
     from sb3_latent.zoo.config import parse_hyperparams_arg
+    from sb3_latent.zoo.tracking import TrackSettings, run_name, tracked
     from sb3_latent.zoo.validation import check_device
 
     watch = None
@@ -80,7 +83,13 @@ def _run_finetune(args: argparse.Namespace) -> int:
         values = {f.name: getattr(args, f.name) for f in dataclasses.fields(FinetuneArgs) if f.name in vars(args)}
         watch = _watch(args)
         set_num_threads(args.num_threads)  # before the model is loaded (rl-zoo's --num-threads)
-        finetune_run(FinetuneArgs(**{**values, "hyperparams": parse_hyperparams_arg(args.hyperparams)}))
+        finetune_args = FinetuneArgs(**{**values, "hyperparams": parse_hyperparams_arg(args.hyperparams)})
+        name = run_name(f"finetune-{Path(args.run).parent.name}", Path(args.run).name, args.seed)
+        with tracked(TrackSettings.from_args(args), name, "finetune") as tracker:
+            summary = finetune_run(finetune_args)
+            if tracker is not None:  # the logger of finetune_run is not streamed: its progress.csv is sent at the end
+                tracker.replay(Path(summary["run_dir"]))
+                tracker.finish(summary)
     except KeyboardInterrupt:
         folder = f" -f {args.log_folder}" if args.log_folder else ""
         exp_id = watch.exp_id_flag() if watch is not None else ""

@@ -15,6 +15,8 @@ from sb3_latent.cli_utils import (
     set_num_threads,
 )
 from sb3_latent.registration import add_gym_packages_argument
+from sb3_latent.zoo.optimize import add_optimize_arguments
+from sb3_latent.zoo.tracking import add_track_arguments
 
 ALGO_HELP = (
     "plas, plas_p (with perturbation), dqs, diffusion_ql, diffusion_bc, td3bc (TD3+BC), iql, bc, td3 (plain offline TD3), "
@@ -165,6 +167,8 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
         tensorboard_help="also write tensorboard events to TENSORBOARD_DIR/ALGO/<run> (default: off)",
         resume_help="continue a run of ALGO on DATASET_ID (the latest, or --exp-id) from its last valid checkpoint",
     )
+    add_track_arguments(p)
+    add_optimize_arguments(p)
     p.set_defaults(func=_run_train)
 
 
@@ -204,7 +208,9 @@ def _add_exp_id(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train(args: argparse.Namespace) -> int:
-    from sb3_latent.zoo.config import parse_hyperparams_arg
+    from sb3_latent.zoo.config import parse_hyperparams_arg, to_yaml_value
+    from sb3_latent.zoo.optimize import optimize, optimize_args
+    from sb3_latent.zoo.tracking import TrackSettings, run_name, tracked
     from sb3_latent.zoo.training import TrainArgs, train
     from sb3_latent.zoo.validation import check_device
 
@@ -238,8 +244,19 @@ def _run_train(args: argparse.Namespace) -> int:
             ope_fqe_steps=args.ope_fqe_steps,
             select_by=args.select_by,
         )
-        train(train_args)
+        if args.optimize:
+            optimize(train_args, optimize_args(args), TrackSettings.from_args(args))
+            return 0
+        with tracked(TrackSettings.from_args(args), run_name(args.algo, args.dataset, args.seed), "train",
+                     {"args": {k: to_yaml_value(v) for k, v in vars(train_args).items()}}) as tracker:  # fmt: skip
+            summary = train(train_args)
+            if tracker is not None:
+                tracker.finish(summary)
     except KeyboardInterrupt:
+        if args.optimize:
+            print("\nInterrupted: the study keeps its finished trials. Continue it with the same command (the same "
+                  "--study-name and --storage).", file=sys.stderr)  # fmt: skip
+            return 130
         exp_id = watch.exp_id_flag() if watch is not None else ""
         print(
             "\nInterrupted. Continue this run with:\n"

@@ -46,6 +46,7 @@ from sb3_latent.zoo.runs import (
     write_yaml,
 )
 from sb3_latent.zoo.selection import SELECT_BY, ope_callback, ope_summary, split_for_ope
+from sb3_latent.zoo.tracking import attach as attach_reporters
 
 
 @dataclass
@@ -350,6 +351,7 @@ def train(args: TrainArgs | None = None, **kwargs: Any) -> dict[str, Any]:
     if args.tensorboard_log:
         tb_dir = Path(args.tensorboard_log) / algo.name / run_dir.name
     model.set_logger(make_logger(run_dir, args.verbose, tb_dir, keep_until=resumed_from))
+    attach_reporters(model.logger, run_dir)  # --track's W&B run, --optimize's trial (sb3_latent.zoo.tracking)
 
     eval_env = None if args.no_env else algo.wrap_env(data.make_env(env_id=args.env, **env_kwargs), run_dir, parsed)
     callbacks = _extra_callbacks(parsed.get("callback"))
