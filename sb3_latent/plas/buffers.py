@@ -53,6 +53,7 @@ class LatentReplayBuffer(OfflineReplayBuffer):
 
     @property
     def env_action_dim(self) -> int:
+        """Components of the env's actions: the width of PLAS+P's residual (read by ``plas.diagnostics``)."""
         assert self.env_actions is not None
         return int(self.env_actions.shape[-1])
 
