@@ -29,8 +29,8 @@ from sb3_latent.ope import (
 from sb3_latent.zoo import training
 from sb3_latent.zoo.runs import load_run
 
-# pure FQE, no Monte-Carlo start: every value the tests check comes from bootstrapping
-TINY_FQE = {"net_arch": (32, 32), "tau": 0.05, "learning_rate": 1e-3, "batch_size": 64, "monte_carlo_steps": 0}
+# pure FQE, no Monte-Carlo start, the whole budget: every value the tests check comes from bootstrapping
+TINY_FQE = {"net_arch": (32, 32), "n_critics": 3, "batch_size": 64, "monte_carlo_steps": 0, "tolerance": 0.0}
 TINY_TD3 = {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"}
 SMALL_FQE = {"net_arch": (16,), "monte_carlo_steps": 10}
 TINY_DQS = {"batch_size": 16, "n_action_candidates": 2, "policy_kwargs": "dict(net_arch=[16, 16], critic_net_arch=[16, 16])"}
@@ -38,15 +38,20 @@ TINY_DQS = {"batch_size": 16, "n_action_candidates": 2, "policy_kwargs": "dict(n
 
 def chain_data(length=10, episodes=40, terminated=False, reward=None, seed=0, **metadata) -> OfflineData:
     """Episodes of ``length`` steps with random 2-d observations and actions in [-1, 1], reward 1 per step
-    (or ``reward(actions)``), ending by termination or by truncation (the time limit)."""
+    (or ``reward(actions)``), ending by termination or by truncation (the time limit). Terminating episodes
+    show the step in the first observation (``t / length``): the steps left are then part of the state."""
     rng = np.random.default_rng(seed)
     n = length * episodes
     actions = rng.uniform(-1, 1, (n, 1)).astype(np.float32)
+    obs, next_obs = rng.normal(size=(n, 2)), rng.normal(size=(n, 2))
+    if terminated:
+        t = np.tile(np.arange(length), episodes)
+        obs[:, 0], next_obs[:, 0] = t / length, (t + 1) / length
     ends = np.zeros(n, bool)
     ends[length - 1 :: length] = True
     rewards = np.ones(n, np.float32) if reward is None else reward(actions).astype(np.float32)
     return OfflineData.from_arrays(
-        rng.normal(size=(n, 2)), actions, rewards, rng.normal(size=(n, 2)), ends & terminated, ends & ~terminated,
+        obs, actions, rewards, next_obs, ends & terminated, ends & ~terminated,
         spaces.Box(-10, 10, (2,)), spaces.Box(-1, 1, (1,)), **metadata,
     )  # fmt: skip
 
@@ -99,14 +104,13 @@ def test_split_errors_say_what_to_do(pendulum_id):
 @pytest.mark.parametrize("terminated", [False, True])
 def test_fqe_recovers_the_value_of_a_known_mdp(terminated):
     """Reward 1 per step for 10 steps: a time limit bootstraps (V = 1 / (1 - gamma)), a termination does not
-    (V = (1 - gamma^10) / (1 - gamma)); the undiscounted return is 10 either way."""
+    (V = (1 - gamma^10) / (1 - gamma))."""
     data = chain_data(terminated=terminated, ref_min_score=0.0, ref_max_score=20.0)
     result = fqe(constant(0.0), data, n_steps=1500, gamma=0.9, **TINY_FQE)
     true_value = (1 - 0.9**10) / (1 - 0.9) if terminated else 10.0
     assert result.value == pytest.approx(true_value, rel=0.06)
-    assert result.episode_return == pytest.approx(10.0, rel=0.04) and result.horizon == 10
-    assert result.normalized_score == pytest.approx(100 * result.episode_return / 20.0)
-    assert result.n_initial_states == 40 and result.n_steps == 1500
+    assert result.value_low <= result.value <= result.value_high
+    assert result.n_initial_states == 40 and result.n_steps == 1500 and result.n_target_updates == 150
 
 
 def test_fqe_ranks_a_good_policy_above_a_bad_one():
@@ -117,30 +121,30 @@ def test_fqe_ranks_a_good_policy_above_a_bad_one():
 
 
 def test_fqe_starts_from_the_behaviour_value():
-    """Uniform behaviour actions: V_beta = E[1 - a^2] / (1 - gamma) = 6.67, so Q_beta(s, 0) = 1 + 0.9 * 6.67 = 7,
-    and the undiscounted 10-step return from Q_beta(s, 0) is 1 + 9 * 2/3 = 7."""
-    estimator = FQE(chain_data(reward=lambda a: 1.0 - a[:, 0] ** 2), gamma=0.9, **{**TINY_FQE, "monte_carlo_steps": 1000})
-    estimator.set_policy(constant(0.0))
-    estimator.train(1)
-    result = estimator.estimate()
-    assert result.value == pytest.approx(7.0, rel=0.05) and result.episode_return == pytest.approx(7.0, rel=0.05)
+    """Uniform behaviour actions: V_beta = E[1 - a^2] / (1 - gamma) = 6.67, so Q_beta(s, 0) = 1 + 0.9 * 6.67 = 7:
+    with 0 FQE steps the estimate is the shared start's, the behaviour's Monte-Carlo fit."""
+    estimator = FQE(chain_data(reward=lambda a: 1.0 - a[:, 0] ** 2), gamma=0.9, n_steps=0,
+                    **{**TINY_FQE, "monte_carlo_steps": 1000})  # fmt: skip
+    (result,) = estimator.fit([constant(0.0)])
+    assert result.value == pytest.approx(7.0, rel=0.05) and result.n_steps == 0
 
 
 def test_fqe_undoes_reward_scaling_exactly_also_with_terminations():
     data = chain_data(terminated=True, reward=lambda a: 1.0 - np.abs(a[:, 0]))
     raw, scaled = (fqe(constant(0.3), d, n_steps=300, gamma=0.9, **TINY_FQE) for d in (data, data.with_rewards(2.0, 1.0)))
-    assert scaled.value == pytest.approx(raw.value, rel=1e-3) and scaled.episode_return == pytest.approx(raw.episode_return, rel=1e-3)
+    assert scaled.value == pytest.approx(raw.value, rel=1e-3) and scaled.value_high == pytest.approx(raw.value_high, rel=1e-3)
 
 
-def test_fqe_warm_start_keeps_the_critic_and_checks_the_policy():
+def test_every_fit_starts_from_the_same_state_and_checks_the_policy():
+    """No warm start: a second fit of the same policy, after another policy's, gives the first fit's curve exactly."""
     data = chain_data()
-    estimator = FQE(data, gamma=0.9, **TINY_FQE)
+    estimator = FQE(data, gamma=0.9, n_steps=200, **{**TINY_FQE, "monte_carlo_steps": 50})
     with pytest.raises(ValueError, match="2-d actions"):
-        estimator.set_policy(lambda obs: np.zeros((len(obs), 2), np.float32))
-    estimator.set_policy(constant(0.0))
-    estimator.train(1500)
-    estimator.set_policy(constant(0.5))  # a new policy, same critic: already close to 1 / (1 - gamma)
-    assert estimator.estimate().value == pytest.approx(10.0, rel=0.1) and estimator.n_steps == 1500
+        estimator.fit([lambda obs: np.zeros((len(obs), 2), np.float32)])
+    (first,) = estimator.fit([constant(0.0)])
+    estimator.fit([constant(0.5)])
+    (again,) = estimator.fit([constant(0.0)])
+    assert again.curve == first.curve and again.n_steps == first.n_steps == 200
     with pytest.raises(ValueError, match="gamma"):
         FQE(data, gamma=1.0)
 
@@ -198,7 +202,9 @@ def test_signals_of_a_critic_and_of_bc(runs, pendulum_id):
     assert dqs["q_initial_env"] == pytest.approx(dqs["q_initial"] / dqs_model.reward_scale_) and dqs["td_error"] >= 0
     bc = OffPolicyEvaluator(validation, fqe_steps=5, fqe_kwargs=SMALL_FQE).evaluate(load_run(runs["bc"], device="cpu").model)
     assert np.isnan(bc["td_error"]) and np.isnan(bc["q_initial"]) and np.isfinite(bc["fqe_value"])
-    assert np.isfinite(bc["fqe_normalized_score"])  # the Pendulum data has reference scores
+    assert bc["fqe_value_low"] < bc["fqe_value"] < bc["fqe_value_high"]  # the bootstrap members' 95% interval
+    # a diffusion policy draws its actions even when acting "deterministically": FQE averages draws of it
+    assert policy_fn_of(dqs_model).stochastic and not policy_fn_of(load_run(runs["td3"], device="cpu").model).stochastic
 
 
 def test_analyze_ope_writes_one_table_of_runs_and_checkpoints(runs, pendulum_id, tmp_path, capsys):
@@ -212,7 +218,9 @@ def test_analyze_ope_writes_one_table_of_runs_and_checkpoints(runs, pendulum_id,
     assert len(rows) == 3 and "| final | 20 |" in rows[0] and "| checkpoint | 10 |" in rows[1]
     assert "Checkpoint each signal selects" in md and "| fqe_value |" in md
     csv = (out / "ope.csv").read_text().splitlines()
-    assert len(csv) == 1 + 9 and "fqe_normalized_score" in csv[0]
+    assert len(csv) == 1 + 9 and "fqe_value_low" in csv[0] and "fqe_converged" in csv[0]
+    curves = json.loads((out / "ope_curves.json").read_text())
+    assert len(curves) == 9 and all(len(c["fqe_curve"]) == 1 + 1 for c in curves)  # the start, then 5 steps: 1 update
     assert sum("recorded" in line for line in csv) == 3 and sum("seed 0" in line for line in csv) == 6
     bc_row = next(line for line in md.splitlines() if line.startswith(f"| {runs['bc']} | bc | final"))
     assert bc_row.split(" | ")[7:9] == ["-", "-"]  # no critic: no TD error, no Q(s0)
@@ -222,8 +230,8 @@ def test_analyze_ope_writes_one_table_of_runs_and_checkpoints(runs, pendulum_id,
 def test_analyze_ope_bad_input_is_one_line_and_exit_code_2(runs, tmp_path, capsys):
     assert main(["analyze", "ope", str(tmp_path / "missing"), "--device", "cpu"]) == 2
     assert "not a run folder" in capsys.readouterr().err
-    assert main(["analyze", "ope", runs["td3"], "--fqe-steps", "0"]) == 2
-    assert "--fqe-steps must be >= 1" in capsys.readouterr().err
+    assert main(["analyze", "ope", runs["td3"], "--fqe-steps", "-1"]) == 2
+    assert "--fqe-steps must be >= 0" in capsys.readouterr().err
     assert main(["analyze", "ope", runs["td3"], "--device", "cpu"]) == 2  # 3 episodes, fraction 0.1
     assert "holds out 0 of them" in capsys.readouterr().err
 
@@ -246,22 +254,37 @@ def test_callback_logs_writes_and_saves_the_ope_best_model(pendulum_id, tmp_path
     recorder = Recorder()
     model.set_logger(Logger(None, [recorder]))
     callback = OffPolicyEvalCallback(
-        validation, eval_freq=20, fqe_data=train, fqe_steps=5, fqe_initial_steps=10, log_path=tmp_path,
+        validation, eval_freq=20, fqe_data=train, fqe_steps=5, log_path=tmp_path,
         best_model_save_path=tmp_path, select_by="td_error", fqe_kwargs=SMALL_FQE,
     )  # fmt: skip
     sb3_latent.train_offline(model, train, 40, callback=callback, progress_bar=False, log_interval=0)
     logged = [(step, kv) for step, kv in recorder.rows if "ope/fqe_value" in kv]
     assert [step for step, _ in logged] == [20, 40]
-    keys = {"ope/fqe_value", "ope/fqe_normalized_score", "ope/td_error", "ope/q_initial", "ope/action_distance"}
+    keys = {"ope/fqe_value", "ope/fqe_value_low", "ope/fqe_value_high", "ope/td_error", "ope/q_initial", "ope/action_distance"}
     assert keys <= set(logged[0][1])
-    assert [e["fqe_steps"] for e in callback.evaluations] == [10, 15]  # warm start: 10 from scratch, then 5 more
+    assert [e["fqe_steps"] for e in callback.evaluations] == [5, 5]  # the same budget from the same start each time
     with np.load(tmp_path / "ope.npz") as saved:
         assert saved["timesteps"].tolist() == [20, 40] and saved["td_error"].shape == (2,)
     content = json.loads((tmp_path / "ope.json").read_text())
     assert content["select_by"] == "td_error" and content["best_timestep"] in (20, 40)
+    assert [len(e["fqe_curve"]) for e in content["evaluations"]] == [2, 2]
     assert (tmp_path / OPE_BEST_MODEL).is_file()
     again = OffPolicyEvalCallback(validation, log_path=tmp_path, select_by="td_error")
     again.restore(20)
     assert again.timesteps == [20] and again.best_timestep == 20
     with pytest.raises(ValueError, match="select_by"):
         OffPolicyEvalCallback(validation, select_by="score")
+
+
+def test_summary_carries_the_fqe_interval(tmp_path):
+    from types import SimpleNamespace
+
+    from sb3_latent.zoo.selection import ope_summary
+
+    record = {"fqe_value": 5.0, "fqe_value_low": 4.0, "fqe_value_high": 6.5, "fqe_converged": 1.0, "td_error": 0.1,
+              "q_initial": 3.0, "action_distance": 0.2}  # fmt: skip
+    callback = SimpleNamespace(evaluations=[{**record, "fqe_value": 7.0}, record], timesteps=[10, 20], select_by="fqe_value",
+                               best_timestep=10, best_value=7.0)  # fmt: skip
+    summary = ope_summary(callback, tmp_path)
+    assert summary["final_ope_fqe_value_low"] == 4.0 and summary["final_ope_fqe_value_high"] == 6.5
+    assert summary["ope_best_fqe_value_interval"] == [4.0, 6.5] and summary["final_ope_fqe_converged"] == 1.0

@@ -1,10 +1,12 @@
 """``sb3-latent analyze ope``: off-policy evaluation of finished runs (final model, optionally each checkpoint).
 
 For each run folder: the dataset split the run recorded (``ope_split.json``), else a fresh seeded
-split; every model judged by :class:`sb3_latent.ope.OffPolicyEvaluator` (FQE from scratch per
-model, the critic's TD error and initial Q, the action distance); one table of all of them
-(``ope.md`` / ``ope.csv``), next to the normalized score the run's own evaluations measured at the
-same step (``evaluations.npz``), and which step each signal would have selected.
+split; every model of the run judged by :class:`sb3_latent.ope.OffPolicyEvaluator` (FQE of all of
+them in one batched fit, each from the same start with the same budget: its discounted value with
+a 95% interval at the held-out episodes' starts; the critic's TD error and initial Q, the action
+distance); one table of all of them (``ope.md`` / ``ope.csv``, FQE's convergence curves in
+``ope_curves.json``), next to the normalized score the run's own evaluations measured at the same
+step (``evaluations.npz``), and which step each signal would have selected.
 """
 
 from __future__ import annotations
@@ -23,9 +25,9 @@ from sb3_latent.zoo.config import ConfigError
 
 #: what FQE fits on: the whole dataset, the training split, or the validation split itself
 FQE_FITS = ("all", "train", "validation")
-OPE_MD, OPE_CSV = "ope.md", "ope.csv"
+OPE_MD, OPE_CSV, OPE_CURVES = "ope.md", "ope.csv", "ope_curves.json"
 #: the signals the selection table compares (see sb3_latent.ope.signals.SIGNALS)
-SELECTING = ("fqe_value", "fqe_return", "td_error", "q_initial", "action_distance")
+SELECTING = ("fqe_value", "fqe_value_low", "td_error", "q_initial", "action_distance")
 
 
 def evaluated_scores(run_dir: Path) -> dict[int, float]:
@@ -41,7 +43,7 @@ def evaluated_scores(run_dir: Path) -> dict[int, float]:
 def ope_run(
     run_dir: str | Path,
     checkpoints: bool = False,
-    fqe_steps: int = 5_000,
+    fqe_steps: int | None = None,
     fqe_fit: str = "all",
     fraction: float = 0.1,
     seed: int = 0,
@@ -50,6 +52,9 @@ def ope_run(
 ) -> list[dict[str, Any]]:
     """One row of signals per model of the run: its final model (or latest checkpoint), then each checkpoint.
 
+    All of the run's models are judged by one batched FQE fit (the same start and budget for each).
+
+    :param fqe_steps: FQE's budget in gradient steps (a cap); None: FQE's default from gamma, with the early stop.
     :param fqe_fit: FQE's transitions (:data:`FQE_FITS`); the value is always read at the validation split's initial states.
     :param fraction: / ``seed``: the split when the run recorded none.
     """
@@ -61,8 +66,8 @@ def ope_run(
 
     if fqe_fit not in FQE_FITS:
         raise ConfigError(f"fqe_fit must be one of {', '.join(FQE_FITS)}, got {fqe_fit!r}.")
-    if fqe_steps < 1:
-        raise ConfigError(f"--fqe-steps must be >= 1, got {fqe_steps}.")
+    if fqe_steps is not None and fqe_steps < 0:
+        raise ConfigError(f"--fqe-steps must be >= 0, got {fqe_steps}.")
     loaded = load_run(run_dir, device=device)
     spec = get_algo(loaded.algo)
     data = spec.prepare_data(load(loaded.dataset), spec.split(loaded.hyperparams)[1])  # the critic's reward units
@@ -80,15 +85,16 @@ def ope_run(
             raw_env = run_env(loaded.saved_args, **env_kwargs)  # the spaces alone for a --no-env run
             models.append(("checkpoint", *spec.load(path, raw_env, loaded.run_dir, loaded.hyperparams, device=device)))
     scores = evaluated_scores(loaded.run_dir)
+    evaluator = OffPolicyEvaluator(validation, fit, fqe_steps, fqe_kwargs=fqe_kwargs, device=device)
+    records = evaluator.evaluate_many([(model, env) for _, model, env in models])
     rows = []
-    for label, model, env in models:
-        evaluator = OffPolicyEvaluator(validation, fit, fqe_steps, warm_start=False, fqe_kwargs=fqe_kwargs, device=device)
+    for (label, model, _), record, result in zip(models, records, evaluator.last_fqe, strict=True):
         step = int(model.num_timesteps)
         rows.append({
             "run_dir": str(loaded.run_dir), "algo": loaded.algo, "dataset": loaded.dataset, "model": label,
-            "step": step, **evaluator.evaluate(model, env), "eval_score": scores.get(step, float("nan")),
+            "step": step, **record, "eval_score": scores.get(step, float("nan")),
             "split": "recorded" if recorded is not None else f"seed {seed}",
-            "n_validation_episodes": len(info["validation_episodes"]), "fqe_fit": fqe_fit,
+            "n_validation_episodes": len(info["validation_episodes"]), "fqe_fit": fqe_fit, "fqe_curve": result.curve,
         })  # fmt: skip
     return rows
 
@@ -119,12 +125,15 @@ def _cell(x: float, digits: int = 4) -> str:
 def ope_markdown(rows: Sequence[dict[str, Any]]) -> str:
     """The signals table (env reward units for FQE, critic units for TD error and Q(s0)), then the selections."""
     lines = [
-        "| run | algo | model | step | FQE value | FQE return | FQE score | TD error | Q(s0) | action dist | eval score |",
+        "| run | algo | model | step | FQE value | FQE 95% interval | FQE converged | TD error | Q(s0) | action dist | eval score |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        cells = [r[k] for k in ("fqe_value", "fqe_return", "fqe_normalized_score", "td_error", "q_initial", "action_distance", "eval_score")]
-        lines.append(f"| {r['run_dir']} | {r['algo']} | {r['model']} | {r['step']} | " + " | ".join(map(_cell, cells)) + " |")
+        interval = f"[{_cell(r['fqe_value_low'])}, {_cell(r['fqe_value_high'])}]"
+        converged = "yes" if r["fqe_converged"] else f"no ({int(r['fqe_steps'])} steps)"
+        cells = [_cell(r[k]) for k in ("td_error", "q_initial", "action_distance", "eval_score")]
+        lines.append(f"| {r['run_dir']} | {r['algo']} | {r['model']} | {r['step']} | {_cell(r['fqe_value'])} | {interval} | "
+                     f"{converged} | " + " | ".join(cells) + " |")  # fmt: skip
     picks = selection_rows(rows)
     if picks:
         lines += ["", "Checkpoint each signal selects (eval score there; best evaluated score of the run):", "",
@@ -135,12 +144,20 @@ def ope_markdown(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def write_ope_report(rows: Sequence[dict[str, Any]], out_dir: str | Path) -> dict[str, Path]:
-    """``out_dir/ope.md`` (:func:`ope_markdown`) and ``out_dir/ope.csv`` (every row, every signal)."""
+    """``out_dir/ope.md`` (:func:`ope_markdown`), ``out_dir/ope.csv`` (every row, every signal) and
+    ``out_dir/ope_curves.json`` (each row's FQE value after every target update)."""
+    import json
+
     from sb3_latent.atomic import atomic_write_text
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    return {"ope_md": atomic_write_text(out / OPE_MD, ope_markdown(rows) + "\n"), "ope_csv": write_csv(list(rows), out / OPE_CSV)}
+    curves = [{k: r[k] for k in ("run_dir", "model", "step", "fqe_curve") if k in r} for r in rows]
+    return {
+        "ope_md": atomic_write_text(out / OPE_MD, ope_markdown(rows) + "\n"),
+        "ope_csv": write_csv([{k: v for k, v in r.items() if k != "fqe_curve"} for r in rows], out / OPE_CSV),
+        "ope_curves": atomic_write_text(out / OPE_CURVES, json.dumps(curves, indent=1)),
+    }
 
 
 def add_ope_parser(analyses: argparse._SubParsersAction) -> None:
@@ -153,11 +170,16 @@ def add_ope_parser(analyses: argparse._SubParsersAction) -> None:
     )
     p.add_argument("run_dirs", nargs="+", metavar="RUN_DIR", help="run folders (LOG_DIR/ALGO/<dataset slug>_<N>)")
     p.add_argument("--checkpoints", action="store_true", help="also every checkpoint in RUN_DIR/checkpoints/")
-    p.add_argument("--fqe-steps", type=int, default=5_000, metavar="N", help="FQE gradient steps per model")
+    p.add_argument("--fqe-steps", type=int, default=None, metavar="N",
+                   help="FQE's budget in gradient steps per model (a cap; 0: the behaviour's fit alone); "
+                   "default: 10 x ceil(5 / (1 - gamma)), stopping early once the value has settled")  # fmt: skip
     p.add_argument("--fqe-fit", choices=FQE_FITS, default="all", help="transitions FQE fits on")
-    p.add_argument("--fqe-mc-steps", type=int, default=1_000, metavar="N",
-                   help="FQE's start: regression steps on the behaviour's Monte-Carlo returns")  # fmt: skip
-    p.add_argument("--fqe-net-arch", type=int, nargs="+", default=[256, 256], metavar="N", help="FQE critics' hidden sizes")
+    p.add_argument("--fqe-mc-steps", type=int, default=None, metavar="N",
+                   help="FQE's shared start: regression steps on the behaviour's Monte-Carlo returns (default 1000)")  # fmt: skip
+    p.add_argument("--fqe-net-arch", type=int, nargs="+", default=None, metavar="N",
+                   help="FQE critics' hidden sizes (default 64 64)")  # fmt: skip
+    p.add_argument("--fqe-critics", type=int, default=None, metavar="N",
+                   help="FQE's bootstrap ensemble per model, for the 95%% interval (default 5)")  # fmt: skip
     p.add_argument("--fraction", type=float, default=0.1, help="validation fraction when the run recorded no split")
     p.add_argument("--seed", type=int, default=0, help="split seed when the run recorded no split")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
@@ -172,7 +194,9 @@ def _run_ope(args: argparse.Namespace) -> int:
     rows, failed = [], 0
     for run_dir in args.run_dirs:
         try:
-            fqe_kwargs = {"monte_carlo_steps": args.fqe_mc_steps, "net_arch": tuple(args.fqe_net_arch)}
+            given = {"monte_carlo_steps": args.fqe_mc_steps, "n_critics": args.fqe_critics,
+                     "net_arch": None if args.fqe_net_arch is None else tuple(args.fqe_net_arch)}  # fmt: skip
+            fqe_kwargs = {k: v for k, v in given.items() if v is not None}  # else FQE's defaults, as in training
             rows += ope_run(run_dir, args.checkpoints, args.fqe_steps, args.fqe_fit, args.fraction, args.seed, args.device,
                             fqe_kwargs)  # fmt: skip
         except (ConfigError, DatasetError, FileNotFoundError) as exc:

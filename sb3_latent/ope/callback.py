@@ -19,22 +19,26 @@ OPE_NPZ = "ope.npz"
 OPE_JSON = "ope.json"
 OPE_BEST_MODEL = "ope_best_model.zip"
 #: the signals logged as ``ope/<name>``
-LOGGED = ("fqe_value", "fqe_return", "fqe_normalized_score", "td_error", "q_initial", "action_distance")
+LOGGED = ("fqe_value", "fqe_value_low", "fqe_value_high", "fqe_converged", "td_error", "q_initial", "action_distance")
 
 
 class OffPolicyEvalCallback(BaseCallback):
     """Every ``eval_freq`` steps (gradient steps under :func:`sb3_latent.train_offline`), the OPE signals.
 
-    Logs ``ope/fqe_value``, ``ope/fqe_return``, ``ope/fqe_normalized_score``, ``ope/td_error``,
-    ``ope/q_initial`` and ``ope/action_distance`` through the SB3 logger (dumped at the evaluation's
-    step, as ``EvalCallback`` does), keeps the history (:attr:`timesteps`, :attr:`evaluations`),
-    writes ``ope.npz`` (``timesteps`` and one array per signal) and ``ope.json`` (the same, the
-    selection and the settings) into ``log_path`` atomically, and saves the model whose
-    ``select_by`` signal is best so far as ``best_model_save_path/ope_best_model.zip``.
+    Logs ``ope/fqe_value`` (FQE's discounted value, with its 95% interval ``ope/fqe_value_low`` /
+    ``ope/fqe_value_high``, and ``ope/fqe_converged``), ``ope/td_error``, ``ope/q_initial`` and
+    ``ope/action_distance`` through the SB3 logger (dumped at the evaluation's step, as
+    ``EvalCallback`` does), keeps the history (:attr:`timesteps`, :attr:`evaluations`, FQE's
+    convergence curves in :attr:`curves`), writes ``ope.npz`` (``timesteps`` and one array per
+    signal) and ``ope.json`` (the same, the curves, the selection and the settings) into
+    ``log_path`` atomically, and saves the model whose ``select_by`` signal is best so far as
+    ``best_model_save_path/ope_best_model.zip``.
 
-    FQE is warm-started: its critic carries over from one evaluation to the next, so each needs only
-    ``fqe_steps`` (``fqe_initial_steps`` for the first, from scratch). The cost of an evaluation is
-    those steps plus one pass of the policy over the FQE transitions and the validation split.
+    Every evaluation fits FQE with the same budget from the same start (the behaviour's
+    Monte-Carlo fit, computed once): no warm start from the previous checkpoint, whose more
+    converged estimates would favour later checkpoints. Its cost is FQE's budget (at most
+    ``fqe_steps``; default from gamma, with an early stop) plus one pass of the policy over the
+    FQE transitions and the validation split.
 
     :param data_validation: held-out episodes, rewards in the units the model trains on
         (:func:`sb3_latent.ope.split_episodes` of the training data).
@@ -42,7 +46,8 @@ class OffPolicyEvalCallback(BaseCallback):
     :param select_by: signal picking the OPE-best model (a key of :data:`~sb3_latent.ope.signals.SIGNALS`).
     :param env: the env the model acts in (PLAS: its latent wrapper); default the model's own env.
     :param policy_fn: what FQE evaluates, default the model's deterministic policy in env units.
-    :param evaluator_kwargs: other :class:`~sb3_latent.ope.OffPolicyEvaluator` arguments (``warm_start``, ``gamma``,
+    :param fqe_steps: FQE's budget in gradient steps per evaluation (a cap); None: its default.
+    :param evaluator_kwargs: other :class:`~sb3_latent.ope.OffPolicyEvaluator` arguments (``gamma``,
         ``fqe_kwargs``, ``device``).
     """
 
@@ -51,8 +56,7 @@ class OffPolicyEvalCallback(BaseCallback):
         data_validation: OfflineData,
         eval_freq: int = 10_000,
         fqe_data: OfflineData | None = None,
-        fqe_steps: int = 2_000,
-        fqe_initial_steps: int | None = None,
+        fqe_steps: int | None = None,
         log_path: str | os.PathLike | None = None,
         best_model_save_path: str | os.PathLike | None = None,
         select_by: str = "fqe_value",
@@ -65,11 +69,12 @@ class OffPolicyEvalCallback(BaseCallback):
         if select_by not in SIGNALS:
             raise ValueError(f"select_by must be one of {', '.join(SIGNALS)}, got {select_by!r}.")
         self.eval_freq, self.select_by, self.env, self.policy_fn = int(eval_freq), select_by, env, policy_fn
-        self.evaluator = OffPolicyEvaluator(data_validation, fqe_data, fqe_steps, fqe_initial_steps, **evaluator_kwargs)
+        self.evaluator = OffPolicyEvaluator(data_validation, fqe_data, fqe_steps, **evaluator_kwargs)
         self.log_path = None if log_path is None else Path(log_path)
         self.best_model_path = None if best_model_save_path is None else Path(best_model_save_path) / OPE_BEST_MODEL
         self.timesteps: list[int] = []
         self.evaluations: list[dict[str, float]] = []
+        self.curves: list[list[float]] = []
         self.best_value, self.best_timestep = float("nan"), None
 
     def _on_step(self) -> bool:
@@ -92,6 +97,7 @@ class OffPolicyEvalCallback(BaseCallback):
         record = self.evaluator.evaluate(self.model, self.env, self.policy_fn)
         self.timesteps.append(step)
         self.evaluations.append(record)
+        self.curves.append(self.evaluator.last_fqe[0].curve)
         for key in LOGGED:
             self.logger.record(f"ope/{key}", record[key])
         self.logger.record("time/total_timesteps", step, exclude="tensorboard")
@@ -117,20 +123,23 @@ class OffPolicyEvalCallback(BaseCallback):
             "best_timestep": self.best_timestep,
             "best_value": self.best_value if np.isfinite(self.best_value) else None,
             "fqe_steps": self.evaluator.fqe_steps,
-            "fqe_initial_steps": self.evaluator.fqe_initial_steps,
-            "warm_start": self.evaluator.warm_start,
             "evaluations": [
-                {"timestep": t, **{k: (v if np.isfinite(v) else None) for k, v in e.items()}}
-                for t, e in zip(self.timesteps, self.evaluations, strict=True)
+                {"timestep": t, **{k: (v if np.isfinite(v) else None) for k, v in e.items()},
+                 **({"fqe_curve": c} if c is not None else {})}
+                for t, e, c in zip(self.timesteps, self.evaluations, self._padded_curves(), strict=True)
             ],
         }
         atomic_write_text(self.log_path / OPE_JSON, json.dumps(content, indent=2))
 
+    def _padded_curves(self) -> list[list[float] | None]:
+        """One curve per evaluation, None for those restored from ``ope.npz`` (whose curves were not kept)."""
+        return [None] * (len(self.evaluations) - len(self.curves)) + list(self.curves)
+
     def restore(self, until_step: int) -> None:
         """Reload the history in ``log_path/ope.npz`` up to ``until_step`` (a resumed run's checkpoint) and its best.
 
-        FQE's critic is not saved: the first evaluation after a resume starts from scratch
-        (``fqe_initial_steps``).
+        Every evaluation fits FQE from the same start, so a resumed run judges its models as an
+        uninterrupted one does; the restored evaluations' curves are not kept.
         """
         path = None if self.log_path is None else self.log_path / OPE_NPZ
         if path is None or not path.is_file():
@@ -141,6 +150,7 @@ class OffPolicyEvalCallback(BaseCallback):
             self.timesteps = [int(t) for t in np.asarray(saved["timesteps"])[keep]]
             columns = {k: np.asarray(saved[k])[keep] for k in keys}
         self.evaluations = [{k: float(columns[k][i]) for k in keys} for i in range(len(self.timesteps))]
+        self.curves = []
         self.best_value, self.best_timestep = float("nan"), None
         for step, record in zip(self.timesteps, self.evaluations, strict=True):
             if self.select_by in record and self._is_better(record[self.select_by]):

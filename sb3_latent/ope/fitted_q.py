@@ -1,50 +1,63 @@
 """Fitted Q Evaluation (Le, Voloshin and Yue, ICML 2019; Paine et al. 2020 for offline model selection).
 
 FQE fits the Q function of a fixed policy pi on logged transitions, then reads the policy's value
-off the critic at initial states: ``V(s0) = Q(s0, pi(s0))``. No env step is taken. Here (one update,
-:meth:`FQE._update`, in the paper's order):
+off the critic at the episode starts: ``V(s0) = E_a~pi(s0) Q(s0, a)``. No env step is taken.
+Here, for K policies at once (one batched network, :class:`FQECritic`), in the paper's order:
 
-0. Start (once per :class:`FQE`): the critic regresses on the behaviour's Monte-Carlo returns
-   of the dataset (:func:`returns_to_go`), so FQE moves from Q of the behaviour policy to Q^pi
-   instead of from a constant: bootstrapping moves a value by ``1 - gamma^(steps * tau)`` of the
-   way (26% in 6,000 steps at gamma 0.99 and tau 0.005).
-1. pi(s') is computed once for every transition (pi is fixed): the target needs no policy call.
-2. Target ``y = r + gamma * (1 - terminated) * agg_j Q'_j(s', pi(s'))``; a time-limit truncation
-   bootstraps, as in SB3. ``Q'`` is a Polyak-averaged copy (``tau``), the "neural FQE" form of the
-   paper's iterated regression; ``agg`` is the mean over the ``n_critics`` critics (``"min"``:
-   TD3's clipped double Q, pessimistic: biased low by the critics' disagreement, compounded by
-   bootstrapping; about -5% on the tests' toy MDP at gamma 0.9).
-3. Each critic regresses on ``y`` (MSE, Adam); ``Q'`` moves by ``tau``. Estimates use ``agg`` too.
+0. Start, the same for every policy (:meth:`FQE.start`, computed once per :class:`FQE`): each
+   ensemble member regresses on the behaviour's Monte-Carlo returns (:func:`returns_to_go`), so
+   FQE moves from Q of the behaviour policy to Q^pi instead of from a constant. Every fit starts
+   from this state with a fresh optimizer and the same minibatch sequence: no warm start from
+   another policy, so no candidate is more converged than another.
+1. ``a' ~ pi(s')`` is drawn once for every transition, ``n_action_samples`` times for a stochastic
+   policy (diffusion policies, IQL's Gaussian actor when judged stochastically): the target
+   averages ``Q'`` over them, the value averages ``Q`` over as many draws at ``s0``.
+2. Target ``y = clip(r + gamma * (1 - terminated) * Q'(s', a'))`` into the values the data can
+   reach, ``[r_min, r_max] / (1 - gamma)`` (with 0 when episodes terminate): without the clip a
+   policy that leaves the data extrapolates without bound (DOPE's reference FQE clips too). A
+   time-limit truncation bootstraps, as in SB3.
+3. Each critic regresses on ``y`` (MSE, Adam); every ``target_update_interval`` steps ``Q' <- Q``.
+
+Budget. One hard target update is one Bellman backup: the distance to Q^pi shrinks by ``gamma``
+per update, ``exp(-n (1 - gamma))`` after n, so ``5 / (1 - gamma)`` target updates (500 at gamma
+0.99) leave ``e^-5 < 1%`` of the start's error, the contraction of ``5 / (tau (1 - gamma))``
+Polyak steps (100k at tau 0.005) for ``tau`` = one update per ``target_update_interval`` steps.
+Each backup only has to move the critic by ``(1 - gamma)`` of the remaining distance, which a few
+Adam steps do: 10 steps per update (5,000 in all at gamma 0.99) came within 5% of the analytic
+value of a gamma-0.99 MDP (``tests/test_ope_convergence.py``) where 20 steps per update gave the same
+value at 2x the cost (5 steps per update was noisier, 2 unstable). Stopping early: after
+``2 / (1 - gamma)`` updates, a policy is done when its value has settled: the slope of V(s0) over
+the last ``1 / (1 - gamma)`` updates, times the ``gamma / (1 - gamma)`` updates' worth of
+distance a geometric approach has left, is below ``tolerance`` of the value range. (An earlier
+check, after ``1 / (1 - gamma)`` updates over half the window, stopped 10% short on that MDP.)
+The curve of V(s0) at every update is returned, and logged at INFO level.
+
+Uncertainty. The ``n_critics`` members are an episode bootstrap: member j fits on a resample (with
+replacement) of whole episodes and reads its value at a resample of the episode starts, its own
+target network (``aggregate="mean"``). The interval is ``value +- t_{0.975, n-1} * sd`` of the
+members' values. ``aggregate="min"``: targets and value take the members' minimum (TD3's clipped
+double Q, pessimistic: biased low by their disagreement, compounded by bootstrapping).
 
 Units. Rewards are taken back to the env's units first, ``r = (r_stored - reward_shift) /
 reward_scale`` (``OfflineData.with_rewards`` records both), so the estimate of data with scaled
-rewards is the estimate of the raw data; this is exact for finite and terminating episodes alike,
-where unscaling a value afterwards (``(V - b / (1 - gamma)) / a``) holds only for an infinite
-horizon. Inside, the critic predicts mean rewards in units of ``c = RMS(r)``, O(1) whatever the
-horizon: ``u = (1 - gamma) Q / c`` and ``g = Q_H / (c h)`` (below); its output biases start at
-the data's mean reward.
+rewards is the estimate of the raw data. Inside, the critic predicts ``u = (1 - gamma) Q / c``,
+mean rewards in units of ``c = RMS(r)``, O(1) whatever the horizon.
 
-Two heads, one fit. The normalized score is defined on *undiscounted* episode returns, which a
-discounted value is not (a policy that falls after 50 of 1000 steps has ``V_0.99 ~ 0.4 * V_1000``).
-Each critic has a second head, the undiscounted return of the ``h`` steps left before the time
-limit ``H``: ``Q_H(s, a, h) = r + (1 - terminated) * Q_H(s', pi(s'), h - 1)``, ``Q_H(., ., 0) = 0``,
-with ``h = H - t`` from the step index ``t`` of the transition in its episode (fed in as ``h / H``).
-In mean-reward units the target is ``g = (r / c + (1 - terminated) * (h - 1) * g') / h``. At an
-initial state (``h = H``) it estimates the episode return, which ``normalized_score`` maps to the
-score. Episodes must start at ``reset()`` for ``t`` to be right. The discounted head does not
-depend on ``h`` (its target bootstraps through the limit); its target reads the critic at
-``max(h - 1, 1)``, never at the unseen ``h = 0``.
+Only the discounted value is estimated: an undiscounted return over a 1,000-step limit needs
+about 1,000 backups and is not what a gamma-discounted fit converges to; select by the value.
 """
 
 from __future__ import annotations
 
-import copy
-from dataclasses import asdict, dataclass
+import logging
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.utils import get_device
 from torch import nn
 
@@ -52,105 +65,165 @@ from sb3_latent.data import OfflineData
 from sb3_latent.data.spaces import scale_action
 from sb3_latent.evaluation import discounted_returns
 from sb3_latent.models.normalization import ObsNormalizer
-from sb3_latent.ope.policies import PolicyFn
+from sb3_latent.ope.policies import PolicyFn, is_stochastic
 
-#: how the critics' estimates are combined (targets and estimates)
+logger = logging.getLogger(__name__)
+
+#: how the members' estimates are combined (targets and estimates)
 AGGREGATES = ("mean", "min")
 
 
-class FQECritic(nn.Module):
-    """``n_critics`` MLPs ``(z-scored s, a in [-1, 1], h / H) -> (u, g)``, discounted and undiscounted mean rewards.
+def default_n_target_updates(gamma: float) -> int:
+    """``ceil(5 / (1 - gamma))`` hard target updates: ``gamma^n < e^-5`` of the start's error is left (500 at 0.99)."""
+    return math.ceil(5.0 / (1.0 - gamma) - 1e-9)
 
-    Shapes: obs (B, obs_dim), actions (B, act_dim), steps_left (B,) -> (n_critics, B, 2).
+
+def t_quantile_975(df: int) -> float:
+    """Student's t 97.5% quantile (two-sided 95%) for ``df`` degrees of freedom (Cornish-Fisher beyond the table)."""
+    table = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262}
+    if df in table:
+        return table[df]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+
+class BatchedLinear(nn.Module):
+    """M independent linear layers in one batched matmul: (M, B, in) -> (M, B, out), ``baddbmm``."""
+
+    def __init__(self, n_models: int, in_features: int, out_features: int):
+        super().__init__()
+        self.weight = nn.Parameter(th.empty(n_models, in_features, out_features))
+        self.bias = nn.Parameter(th.empty(n_models, 1, out_features))
+
+    def reset_parameters(self, generator: th.Generator) -> None:
+        """``nn.Linear``'s default init (uniform in +-1/sqrt(in)), drawn for each model from ``generator``."""
+        bound = 1.0 / math.sqrt(self.weight.shape[1])
+        with th.no_grad():
+            self.weight.uniform_(-bound, bound, generator=generator)
+            self.bias.uniform_(-bound, bound, generator=generator)
+
+    def forward(self, x: th.Tensor) -> th.Tensor:
+        return th.baddbmm(self.bias, x, self.weight)
+
+
+class FQECritic(nn.Module):
+    """``n_models`` MLPs ``(z-scored s, a in [-1, 1]) -> u`` (mean reward, see the module docstring), stacked.
+
+    Shapes: obs (M or 1, B, obs_dim), actions (M or 1, B, act_dim) -> (M, B). ReLU hidden layers.
     """
 
-    def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, action_dim: int, net_arch: list[int], n_critics: int):
+    def __init__(self, obs_mean: np.ndarray, obs_std: np.ndarray, action_dim: int, net_arch: Sequence[int], n_models: int):
         super().__init__()
         self.normalize = ObsNormalizer(obs_mean, obs_std)
-        in_dim = len(obs_mean) + action_dim + 1
-        self.q_nets = nn.ModuleList(nn.Sequential(*create_mlp(in_dim, 2, list(net_arch))) for _ in range(n_critics))
+        sizes = [len(obs_mean) + action_dim, *net_arch, 1]
+        self.layers = nn.ModuleList(BatchedLinear(n_models, i, o) for i, o in zip(sizes[:-1], sizes[1:], strict=True))
+        self.n_models = n_models
 
-    def forward(self, obs: th.Tensor, actions: th.Tensor, steps_left: th.Tensor) -> th.Tensor:
-        x = th.cat([self.normalize(obs), actions, steps_left[:, None]], dim=1)
-        return th.stack([q(x) for q in self.q_nets])
+    def forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        x = th.cat([self.normalize(obs), actions], dim=-1)
+        x = x.expand(self.n_models, *x.shape[1:]) if x.shape[0] == 1 else x
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = th.relu(x)
+        return x[..., 0]
 
 
 @dataclass
 class FQEResult:
-    """FQE's estimate for the initial states it was asked about, in the env's reward units.
+    """FQE's estimate of one policy at the initial states it was asked about, in the env's reward units.
 
-    ``value``: mean discounted value ``Q(s0, pi(s0))``; ``episode_return``: mean undiscounted
-    return over the horizon; ``normalized_score``: that return's normalized score (None without
-    reference scores). ``loss``: mean critic loss of the last training call (internal units).
+    ``value``: mean discounted value ``V(s0)``; ``value_low`` / ``value_high``: its 95% interval
+    (episode bootstrap over the ``n_critics`` members, NaN with one member); ``member_values``: each
+    member's estimate. ``n_steps`` / ``n_target_updates``: gradient steps and target updates when it
+    stopped; ``converged``: whether V(s0) settled before the budget ran out. ``curve``: V(s0) after
+    each target update (``curve[0]`` at the start). ``loss``: mean critic loss of the fit's last
+    target update (internal units).
     """
 
     value: float
-    episode_return: float
-    normalized_score: float | None
+    value_low: float
+    value_high: float
     gamma: float
-    horizon: int
     n_initial_states: int
     n_steps: int
+    n_target_updates: int
+    converged: bool
     loss: float
+    member_values: list[float] = field(default_factory=list)
+    curve: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
-def returns_to_go(data: OfflineData, rewards: np.ndarray, gamma: float, horizon: int) -> tuple[np.ndarray, np.ndarray]:
-    """The behaviour's Monte-Carlo returns of every transition: discounted ``G_t`` and undiscounted to the limit, (N,) each.
+def returns_to_go(data: OfflineData, rewards: np.ndarray, gamma: float) -> np.ndarray:
+    """The behaviour's discounted Monte-Carlo return ``G_t`` of every transition, (N,).
 
-    Exact for terminated episodes and for episodes cut at the time limit (undiscounted). Beyond a
-    truncation the unseen tail is taken at the episode's mean reward: ``V(s_T) ~ mean r / (1 - gamma)``,
-    and the undiscounted one ``mean r`` per step left before the limit.
+    Exact for terminated episodes. Beyond a truncation the unseen tail is taken at the episode's
+    mean reward: ``V(s_T) ~ mean r / (1 - gamma)``.
     """
-    discounted, undiscounted = np.empty(len(data)), np.empty(len(data))
+    out = np.empty(len(data))
     for start, n in zip(data.episode_starts, data.episode_lengths, strict=True):
         r, end = rewards[start : start + n], start + n - 1
-        terminated, mean = bool(data.terminations[end]), float(r.mean())
-        left_after = horizon - n  # steps between the episode's end and the time limit
-        discounted[start : end + 1] = discounted_returns(r, gamma, terminated, mean / (1.0 - gamma))
-        undiscounted[start : end + 1] = discounted_returns(r, 1.0, terminated, mean * left_after)
-    return discounted, undiscounted
+        out[start : end + 1] = discounted_returns(r, gamma, bool(data.terminations[end]), float(r.mean()) / (1.0 - gamma))
+    return out
 
 
-def default_horizon(data: OfflineData) -> int:
-    """The env's time limit (``env_spec.max_episode_steps``) or, when longer or unknown, the longest episode."""
-    limit = getattr(data.env_spec, "max_episode_steps", None)
-    return int(max(limit or 0, data.episode_lengths.max()))
+def value_range(data: OfflineData, rewards: np.ndarray, gamma: float) -> tuple[float, float]:
+    """The discounted values the data can reach, ``[r_min, r_max] / (1 - gamma)``, widened to 0 when episodes terminate."""
+    low, high = float(rewards.min()) / (1.0 - gamma), float(rewards.max()) / (1.0 - gamma)
+    if data.terminations.any():
+        low, high = min(low, 0.0), max(high, 0.0)
+    return low, high
+
+
+def _episode_bootstrap(lengths: np.ndarray, n_members: int, seed: int) -> np.ndarray:
+    """(n_members, n_episodes) counts: member j's resample with replacement of the episodes (seeded by ``seed`` and j)."""
+    n = len(lengths)
+    return np.stack([np.bincount(np.random.default_rng([seed, j]).integers(0, n, n), minlength=n) for j in range(n_members)])
 
 
 class FQE:
-    """Fitted Q Evaluation of deterministic policies on ``data``'s transitions (see the module docstring).
+    """Fitted Q Evaluation of policies on ``data``'s transitions, many at once (see the module docstring).
 
-    Keep one instance to evaluate a sequence of policies (checkpoints of one training run):
-    :meth:`set_policy` swaps the policy and keeps the critic, so the next :meth:`train` starts from
-    the previous policy's Q, close to the new one's (warm start).
+    One instance holds the data on the device and the start (the Monte-Carlo pre-fit, computed on
+    first use); each :meth:`fit` judges a list of policies with one batched network from that start.
 
     :param data: transitions to fit on (rewards in any units recorded by ``with_rewards``).
     :param gamma: discount of ``value`` (in (0, 1)).
-    :param horizon: time limit H of ``episode_return``; default :func:`default_horizon`.
-    :param net_arch: hidden sizes of each critic (SB3's ``ContinuousCritic`` default is [400, 300] for TD3).
+    :param net_arch: hidden sizes of each critic.
+    :param n_critics: members of the bootstrap ensemble per policy (the 95% interval needs at least 2).
+    :param aggregate: ``"mean"`` or ``"min"`` over the members (:data:`AGGREGATES`).
+    :param target_update_interval: gradient steps per hard target update.
+    :param n_target_updates: the budget in target updates; default :func:`default_n_target_updates` (500 at gamma 0.99).
+    :param n_steps: the budget in gradient steps, instead (a cap; tests and quick looks); None: from ``n_target_updates``.
+    :param tolerance: early stop once the value's projected remaining change is below this share of
+        the value range (:func:`value_range`); 0: run the whole budget.
+    :param n_action_samples: draws of a stochastic policy averaged at every s' and s0 (1 for a deterministic one).
     :param max_transitions: fit on a random subset of at most this many transitions (bounds the
         one-off cost of pi(s') per policy); None: all of them.
-    :param monte_carlo_steps: regression steps on the behaviour's Monte-Carlo returns
-        (:func:`returns_to_go`) before the first FQE step: FQE then starts from Q of the
-        behaviour policy, not from a constant (0: no such start).
+    :param monte_carlo_steps: regression steps on the behaviour's Monte-Carlo returns, the shared start (0: none).
+    :param bootstrap: resample episodes per member (False: members differ by their initialisation only).
     """
 
     def __init__(
         self,
         data: OfflineData,
         gamma: float = 0.99,
-        horizon: int | None = None,
-        net_arch: tuple[int, ...] | list[int] = (256, 256),
-        n_critics: int = 2,
+        net_arch: Sequence[int] = (64, 64),
+        n_critics: int = 5,
         aggregate: str = "mean",
-        learning_rate: float = 3e-4,
-        tau: float = 0.005,
+        learning_rate: float = 1e-3,
+        target_update_interval: int = 10,
+        n_target_updates: int | None = None,
+        n_steps: int | None = None,
+        tolerance: float = 0.01,
         batch_size: int = 256,
+        n_action_samples: int = 5,
         max_transitions: int | None = None,
         monte_carlo_steps: int = 1_000,
+        bootstrap: bool = True,
         device: th.device | str = "auto",
         seed: int = 0,
     ):
@@ -158,140 +231,278 @@ class FQE:
             raise ValueError(f"FQE's gamma must be in (0, 1), got {gamma}.")
         if aggregate not in AGGREGATES:
             raise ValueError(f"aggregate must be one of {', '.join(AGGREGATES)}, got {aggregate!r}.")
-        self.aggregate = aggregate
-        self.data, self.gamma, self.tau, self.batch_size = data, float(gamma), float(tau), int(batch_size)
-        self.horizon = int(horizon or default_horizon(data))
-        if self.horizon < data.episode_lengths.max():
-            raise ValueError(f"horizon {self.horizon} is shorter than the longest episode ({data.episode_lengths.max()}).")
-        self.device, self.n_steps, self.last_loss = get_device(device), 0, float("nan")
-        self.generator = th.Generator(device=self.device).manual_seed(seed)
+        if n_critics < 1 or target_update_interval < 1 or n_action_samples < 1:
+            raise ValueError("n_critics, target_update_interval and n_action_samples must be >= 1.")
+        self.data, self.gamma, self.aggregate, self.seed = data, float(gamma), aggregate, int(seed)
+        self.net_arch, self.n_critics, self.learning_rate = tuple(net_arch), int(n_critics), float(learning_rate)
+        self.batch_size, self.n_action_samples, self.tolerance = int(batch_size), int(n_action_samples), float(tolerance)
+        self.target_update_interval = int(target_update_interval)
+        self.n_target_updates = int(n_target_updates or default_n_target_updates(self.gamma))
+        self.n_steps = int(n_steps) if n_steps is not None else self.n_target_updates * self.target_update_interval
+        self.monte_carlo_steps, self.device = int(monte_carlo_steps), get_device(device)
         rows = np.arange(len(data))
         if max_transitions is not None and max_transitions < len(data):
             rows = np.sort(np.random.default_rng(seed).choice(len(data), max_transitions, replace=False))
         self.rows = rows
         rewards = (data.rewards.astype(np.float64) - data.reward_shift) / data.reward_scale  # env units
         self.reward_unit = float(max(np.sqrt(np.mean(rewards**2)), 1e-8))
-        steps_left = self.horizon - (np.arange(len(data)) - np.repeat(data.episode_starts, data.episode_lengths))
+        low, high = value_range(data, rewards, self.gamma)
+        self.value_low, self.value_high = low, high
+        self.clip = ((1 - self.gamma) * low / self.reward_unit, (1 - self.gamma) * high / self.reward_unit)
         t = lambda x: th.as_tensor(np.asarray(x)[rows], dtype=th.float32, device=self.device)  # noqa: E731
         self.obs, self.next_obs = t(data.observations), t(data.next_observations)
-        self.actions = t(data.scaled_actions())
-        self.rewards = t(rewards / self.reward_unit)
+        self.actions, self.rewards = t(data.scaled_actions()), t((1 - self.gamma) * rewards / self.reward_unit)
         self.not_terminated = t(~data.terminations)
-        self.h, self.next_h = t(steps_left / self.horizon), t(np.maximum(steps_left - 1, 1) / self.horizon)
-        self.inv_steps_left, self.steps_after = t(1.0 / steps_left), t(steps_left - 1)
-        discounted, undiscounted = returns_to_go(data, rewards, self.gamma, self.horizon)
-        self.monte_carlo = t(np.stack([(1 - self.gamma) * discounted, undiscounted / steps_left], 1) / self.reward_unit)
-        self.monte_carlo_steps = int(monte_carlo_steps)
-        self.next_actions: th.Tensor | None = None
-        self.initial_obs: th.Tensor | None = None
-        self.initial_actions: th.Tensor | None = None
-        with th.random.fork_rng(devices=[]):
-            th.manual_seed(seed)
-            self.critic = FQECritic(data.obs_mean, data.obs_std, data.actions.shape[1], list(net_arch), n_critics)
-            for q_net in self.critic.q_nets:  # start at the data's mean reward (see the module docstring)
-                q_net[-1].bias.data.fill_(float(rewards[rows].mean()) / self.reward_unit)
-        self.critic = self.critic.to(self.device)
-        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self._params, self._target_params = list(self.critic.parameters()), list(self.critic_target.parameters())
-        self.optimizer = th.optim.Adam(self._params, lr=learning_rate, foreach=True)
+        self.monte_carlo = t((1 - self.gamma) * returns_to_go(data, rewards, self.gamma) / self.reward_unit).clamp(*self.clip)
+        # the episode bootstrap: member j samples transition table[j, :length[j]] uniformly
+        episode = np.repeat(np.arange(data.n_episodes), data.episode_lengths)[rows]
+        counts = _episode_bootstrap(data.episode_lengths, self.n_critics, self.seed)
+        if not bootstrap:
+            counts = np.ones_like(counts)
+        tables = [np.repeat(np.arange(len(rows)), c[episode]) for c in counts]
+        self.table_lengths = th.as_tensor([len(x) for x in tables], device=self.device)
+        table = np.zeros((self.n_critics, max(len(x) for x in tables)), np.int64)
+        for j, x in enumerate(tables):
+            table[j, : len(x)] = x
+        self.table = th.as_tensor(table, device=self.device)
+        self.bootstrap = bool(bootstrap)
+        self._start: dict[str, th.Tensor] | None = None
 
-    def _scaled(self, policy_fn: PolicyFn, obs: np.ndarray) -> th.Tensor:
-        actions = np.asarray(policy_fn(obs), dtype=np.float32).reshape(len(obs), -1)
-        if actions.shape[1] != self.data.actions.shape[1]:
-            raise ValueError(
-                f"the policy returns {actions.shape[1]}-d actions, the dataset's are {self.data.actions.shape[1]}-d: "
-                "policy_fn must return env actions (for a latent model use sb3_latent.ope.policy_fn_of(model, env))."
-            )
-        scaled = np.clip(scale_action(self.data.action_space, actions), -1.0, 1.0)
-        return th.as_tensor(scaled, dtype=th.float32, device=self.device)
+    # -- pieces ---------------------------------------------------------------------------------------
+    def _critic(self, n_policies: int) -> FQECritic:
+        return FQECritic(self.data.obs_mean, self.data.obs_std, self.actions.shape[1], self.net_arch, n_policies * self.n_critics)
 
-    def set_policy(self, policy_fn: PolicyFn, initial_observations: np.ndarray | None = None) -> None:
-        """Evaluate ``policy_fn`` from now on: pi(s') of every fitted transition and pi(s0) computed once.
+    def _batch(self, generator: th.Generator) -> th.Tensor:
+        """(n_critics, B) transition rows: each member's uniform draw from its bootstrap resample."""
+        u = th.rand((self.n_critics, self.batch_size), generator=generator, device=self.device)
+        return self.table.gather(1, (u * self.table_lengths[:, None]).long())
 
-        :param initial_observations: (M, obs_dim) states whose value :meth:`estimate` reports
-            (the held-out episodes' first observations); default: the fitted data's own.
+    def _agg(self, q: th.Tensor, n_policies: int) -> th.Tensor:
+        """(K * n_critics, ...) -> (K, n_critics, ...), the members replaced by their minimum with ``aggregate="min"``."""
+        q = q.view(n_policies, self.n_critics, *q.shape[1:])
+        return q.min(dim=1, keepdim=True).values.expand_as(q) if self.aggregate == "min" else q
+
+    def _scaled(self, policy_fn: PolicyFn, obs: np.ndarray) -> np.ndarray:
+        """(S, B, act_dim) draws of ``pi(obs)`` scaled to [-1, 1]: S = ``n_action_samples`` for a stochastic policy, else 1."""
+        n = self.n_action_samples if is_stochastic(policy_fn) else 1
+        draw = getattr(policy_fn, "sample", policy_fn)
+        out = []
+        for j in range(n):
+            with th.random.fork_rng(devices=[]):  # reproducible draws (SB3 policies sample from torch's RNG)
+                th.manual_seed(self.seed + j)
+                actions = np.asarray(draw(obs), dtype=np.float32).reshape(len(obs), -1)
+            if actions.shape[1] != self.actions.shape[1]:
+                raise ValueError(
+                    f"the policy returns {actions.shape[1]}-d actions, the dataset's are {self.actions.shape[1]}-d: "
+                    "policy_fn must return env actions (for a latent model use sb3_latent.ope.policy_fn_of(model, env))."
+                )
+            out.append(np.clip(scale_action(self.data.action_space, actions), -1.0, 1.0))
+        return np.stack(out).astype(np.float32)
+
+    def _q(self, critic: nn.Module, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Q averaged over action draws: obs (n_critics, B, d), actions (K, n_critics, S, B, a) -> (K * n_critics, B)."""
+        k, n, s, b, a = actions.shape
+        obs = obs[:, None].expand(n, s, b, obs.shape[-1]).reshape(1, n, s * b, -1).expand(k, -1, -1, -1)
+        return critic(obs.reshape(k * n, s * b, -1), actions.reshape(k * n, s * b, a)).view(k * n, s, b).mean(dim=1)
+
+    def start(self) -> dict[str, th.Tensor]:
+        """The state every fit starts from (one policy's members): seeded init, then the Monte-Carlo regression."""
+        if self._start is None:
+            generator = th.Generator(device="cpu").manual_seed(self.seed)
+            critic = self._critic(1)
+            for layer in critic.layers:
+                layer.reset_parameters(generator)
+            critic = critic.to(self.device)
+            with th.no_grad():  # start at the data's mean reward, u = mean r / c
+                critic.layers[-1].bias.fill_(float(self.rewards.mean()) / (1.0 - self.gamma))
+            if self.monte_carlo_steps > 0:
+                optimizer = th.optim.Adam(critic.parameters(), lr=self.learning_rate)
+                batches = th.Generator(device=self.device).manual_seed(self.seed + 1)
+                for _ in range(self.monte_carlo_steps):
+                    i = self._batch(batches)
+                    loss = ((critic(self.obs[i], self.actions[i]) - self.monte_carlo[i]) ** 2).mean(dim=1).sum()
+                    optimizer.zero_grad()
+                    loss.backward()
+                    optimizer.step()
+            self._start = {k: v.detach().clone() for k, v in critic.state_dict().items()}
+        return self._start
+
+    def _settled(self, curve: list[float]) -> bool:
+        """Whether V(s0)'s projected remaining change (slope over the last window, times gamma / (1 - gamma)) is within tolerance."""
+        window = max(3, math.ceil(1.0 / (1.0 - self.gamma)))
+        if self.tolerance <= 0 or len(curve) <= 2 * window:
+            return False
+        y = np.asarray(curve[-window:])
+        x = np.arange(window) - (window - 1) / 2
+        slope = float((x * (y - y.mean())).sum() / (x**2).sum())
+        left = abs(slope) * self.gamma / (1.0 - self.gamma)
+        return left <= self.tolerance * (self.value_high - self.value_low)
+
+    # -- the fit --------------------------------------------------------------------------------------
+    def fit(self, policy_fns: Sequence[PolicyFn], initial_observations: np.ndarray | None = None) -> list[FQEResult]:
+        """Judge ``policy_fns`` (K of them, one batched network) from the shared start; one :class:`FQEResult` each.
+
+        :param initial_observations: (M, obs_dim) states whose value is reported (the held-out
+            episodes' first observations); default every episode start of the fitted data.
+            Each member reads its value at its own bootstrap resample of them.
         """
-        obs0 = self.data.observations[self.data.episode_starts] if initial_observations is None else initial_observations
-        self.next_actions = self._scaled(policy_fn, self.next_obs.cpu().numpy())
-        self.initial_obs = th.as_tensor(np.asarray(obs0, dtype=np.float32), device=self.device)
-        self.initial_actions = self._scaled(policy_fn, np.asarray(obs0, dtype=np.float32))
+        k = len(policy_fns)
+        if k == 0:
+            return []
+        began = time.perf_counter()
+        obs0_np = self.data.observations[self.data.episode_starts] if initial_observations is None else initial_observations
+        obs0_np = np.asarray(obs0_np, dtype=np.float32).reshape(len(obs0_np), -1)
+        next_obs_np = self.next_obs.cpu().numpy()
+        draws = [(self._scaled(fn, next_obs_np), self._scaled(fn, obs0_np)) for fn in policy_fns]
+        n_samples = max(d[0].shape[0] for d in draws)  # deterministic policies' one draw repeated
+        rep = lambda x: np.concatenate([x] * (n_samples // x.shape[0]))  # noqa: E731
+        next_actions = th.as_tensor(np.stack([rep(d[0]) for d in draws]), device=self.device)  # (K, S, N, a)
+        actions0 = th.as_tensor(np.stack([rep(d[1]) for d in draws]), device=self.device)  # (K, S, M, a)
+        obs0 = th.as_tensor(obs0_np, device=self.device)[None].expand(self.n_critics, -1, -1)
+        actions0 = actions0[:, None].expand(-1, self.n_critics, -1, -1, -1)  # (K, n_critics, S, M, a)
+        if initial_observations is None:  # the fit's own episodes: the members' resample of them
+            counts = _episode_bootstrap(self.data.episode_lengths, self.n_critics, self.seed)
+        else:
+            counts = _episode_bootstrap(np.ones(len(obs0_np), int), self.n_critics, self.seed + 7)
+        if not self.bootstrap:
+            counts = np.ones_like(counts)
+        weights = th.as_tensor(counts / counts.sum(axis=1, keepdims=True), dtype=th.float32, device=self.device)
 
-    def _agg(self, q: th.Tensor) -> th.Tensor:
-        """(n_critics, B, 2) -> (B, 2): the mean, or the min, over the critics."""
-        return q.min(dim=0).values if self.aggregate == "min" else q.mean(dim=0)
+        start = self.start()
+        critic = self._critic(k).to(self.device)
+        critic.load_state_dict({n: v.repeat(k, *([1] * (v.dim() - 1))) if n.startswith("layers") else v for n, v in start.items()})
+        target = self._critic(k).to(self.device).requires_grad_(False)
+        target.load_state_dict(critic.state_dict())
+        optimizer = th.optim.Adam(critic.parameters(), lr=self.learning_rate, foreach=True)
+        generator = th.Generator(device=self.device).manual_seed(self.seed + 2)
 
-    def _step(self, i: th.Tensor, y: th.Tensor) -> th.Tensor:
-        """Regress every critic on ``y`` (B, 2) at batch ``i`` (MSE, Adam); returns the detached loss."""
-        q = self.critic(self.obs[i], self.actions[i], self.h[i])
-        loss = ((q - y) ** 2).mean(dim=(1, 2)).sum()
-        self.optimizer.zero_grad()
-        loss.backward()
-        self.optimizer.step()
-        return loss.detach()
+        def values() -> th.Tensor:
+            """(K, n_critics + 1): each member's value at its resample of the states, then the aggregate's mean over all of them."""
+            with th.no_grad():
+                q = self._q(critic, obs0, actions0).clamp(*self.clip).view(k, self.n_critics, -1)  # (K, n_critics, M)
+            members = (q * weights[None]).sum(dim=2)
+            point = self._agg(q.view(k * self.n_critics, -1), k).mean(dim=1).mean(dim=1)
+            return th.cat([members, point[:, None]], dim=1)
 
-    def _update(self) -> th.Tensor:
-        """One FQE step on a uniform batch; returns the critic loss (internal units, a detached scalar tensor)."""
-        assert self.next_actions is not None, "call set_policy() first"
-        i = th.randint(len(self.rows), (self.batch_size,), device=self.device, generator=self.generator)
-        # 2. targets from the Polyak copy, at pi(s') precomputed
-        with th.no_grad():
-            next_q = self._agg(self.critic_target(self.next_obs[i], self.next_actions[i], self.next_h[i]))
-            discounted = (1.0 - self.gamma) * self.rewards[i] + self.gamma * self.not_terminated[i] * next_q[:, 0]
-            carried = self.not_terminated[i] * self.steps_after[i] * next_q[:, 1]
-            undiscounted = (self.rewards[i] + carried) * self.inv_steps_left[i]
-        # 3. regression of every critic on y, then the Polyak step
-        loss = self._step(i, th.stack([discounted, undiscounted], dim=1))
-        th._foreach_lerp_(self._target_params, self._params, self.tau)  # Polyak: p' <- (1 - tau) p' + tau p
-        return loss
+        curves, losses = [values()], []
+        stopped: list[int | None] = [None] * k
+        final: list[th.Tensor | None] = [None] * k
+        final_loss = [float("nan")] * k
+        n_updates = 0
+        for step in range(1, self.n_steps + 1):
+            i = self._batch(generator)  # (n_critics, B), the same rows for every policy
+            with th.no_grad():
+                next_actions_i = next_actions[:, :, i].transpose(1, 2)  # (K, n_critics, S, B, a)
+                next_q = self._agg(self._q(target, self.next_obs[i], next_actions_i), k)
+                y = (self.rewards[i] + self.gamma * self.not_terminated[i] * next_q.view(k, self.n_critics, -1)).clamp(*self.clip)
+            q = critic(self.obs[i].repeat(k, 1, 1), self.actions[i].repeat(k, 1, 1)).view(k, self.n_critics, -1)
+            per_policy = ((q - y) ** 2).mean(dim=2).sum(dim=1)  # (K,)
+            optimizer.zero_grad()
+            per_policy.sum().backward()
+            optimizer.step()
+            losses.append(per_policy.detach())
+            if step % self.target_update_interval == 0 or step == self.n_steps:
+                target.load_state_dict(critic.state_dict())
+                n_updates += 1
+                curves.append(values())
+                loss = th.stack(losses).mean(dim=0).cpu().numpy() / self.n_critics
+                losses = []
+                curve = th.stack(curves)[:, :, -1].cpu().numpy() * self.reward_unit / (1 - self.gamma)  # (T, K)
+                for j in range(k):
+                    if stopped[j] is None and (self._settled(list(curve[:, j])) or step == self.n_steps):
+                        stopped[j], final[j], final_loss[j] = step, curves[-1][j], float(loss[j])
+                if all(s is not None for s in stopped):
+                    break
+        for j in range(k):  # a budget of 0 steps: the start's value (the behaviour's fit alone)
+            if stopped[j] is None:
+                stopped[j], final[j] = 0, curves[-1][j]
+        curve = (th.stack(curves)[:, :, -1].cpu().numpy() * self.reward_unit / (1 - self.gamma)).T  # (K, T)
+        results = []
+        for j in range(k):
+            v = final[j].cpu().numpy().astype(np.float64) * self.reward_unit / (1 - self.gamma)
+            members, point = v[:-1], float(v[-1])
+            n_curve = 1 + stopped[j] // self.target_update_interval + int(stopped[j] % self.target_update_interval > 0)
+            half = t_quantile_975(len(members) - 1) * float(np.std(members, ddof=1)) if len(members) > 1 else float("nan")
+            results.append(FQEResult(
+                value=point, value_low=point - half, value_high=point + half, gamma=self.gamma,
+                n_initial_states=len(obs0_np), n_steps=int(stopped[j]), n_target_updates=n_curve - 1,
+                converged=bool(0 < stopped[j] < self.n_steps or self._settled(list(curve[j, :n_curve]))),
+                loss=final_loss[j], member_values=[float(x) for x in members], curve=[float(x) for x in curve[j, :n_curve]],
+            ))  # fmt: skip
+        logger.info("FQE of %d policies: %d steps, %.1f s", k, max(s or 0 for s in stopped), time.perf_counter() - began)
+        for j, r in enumerate(results):
+            every = max(1, len(r.curve) // 10)
+            logger.info("FQE policy %d: value %.4g [%.4g, %.4g], %s after %d target updates; V(s0) every %d updates: %s",
+                        j, r.value, r.value_low, r.value_high, "converged" if r.converged else "budget spent",
+                        r.n_target_updates, every, " ".join(f"{v:.4g}" for v in r.curve[::every]))  # fmt: skip
+        return results
 
-    def _fit_monte_carlo(self) -> None:
-        """The start: ``monte_carlo_steps`` regressions on the behaviour's returns, copied into the target."""
-        for _ in range(self.monte_carlo_steps):
-            i = th.randint(len(self.rows), (self.batch_size,), device=self.device, generator=self.generator)
-            self._step(i, self.monte_carlo[i])
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        self.monte_carlo_steps = 0
-
-    def train(self, n_steps: int) -> float:
-        """``n_steps`` FQE gradient steps (after the Monte-Carlo start, the first time); returns their mean loss."""
-        if n_steps > 0 and self.monte_carlo_steps > 0:
-            self._fit_monte_carlo()
-        losses = [self._update() for _ in range(int(n_steps))]  # one device sync at the end, not one per step
-        self.n_steps += int(n_steps)
-        if losses:
-            self.last_loss = float(th.stack(losses).mean())
-        return self.last_loss
-
-    def estimate(self) -> FQEResult:
-        """The value of the initial states given to :meth:`set_policy`, in env reward units."""
-        assert self.initial_obs is not None and self.initial_actions is not None, "call set_policy() first"
-        h0 = th.ones(len(self.initial_obs), device=self.device)
-        with th.no_grad():
-            q = self._agg(self.critic(self.initial_obs, self.initial_actions, h0)).double().cpu().numpy()
-        value = float(q[:, 0].mean()) * self.reward_unit / (1.0 - self.gamma)  # internal -> env units
-        episode_return = float(q[:, 1].mean()) * self.reward_unit * self.horizon  # g at h = H
-        score = float(self.data.normalized_score(episode_return)) if self.data.has_ref_scores else None
-        return FQEResult(value, episode_return, score, self.gamma, self.horizon, len(q), self.n_steps, self.last_loss)
 
 
 def fqe(
     policy_fn: PolicyFn,
     data: OfflineData,
-    n_steps: int = 20_000,
+    n_steps: int | None = None,
     gamma: float = 0.99,
     eval_data: OfflineData | None = None,
     **kwargs: Any,
 ) -> FQEResult:
-    """Fit Q^pi of ``policy_fn`` on ``data`` for ``n_steps`` steps; value of ``eval_data``'s initial states.
+    """Fit Q^pi of ``policy_fn`` on ``data`` (the default budget, or ``n_steps``); value of ``eval_data``'s episode starts.
 
-    :param policy_fn: observations (B, obs_dim) float32 -> env actions (B, act_dim), deterministic
-        (:func:`~sb3_latent.ope.policy_fn_of` for SB3 and PLAS models).
+    :param policy_fn: observations (B, obs_dim) float32 -> env actions (B, act_dim)
+        (:func:`~sb3_latent.ope.policy_fn_of` for SB3 and PLAS models; a ``stochastic`` one is drawn several times).
     :param data: transitions FQE fits on (the whole dataset or the training split).
     :param eval_data: held-out episodes whose first observations are evaluated; default ``data``'s.
-    :param kwargs: the other :class:`FQE` arguments (``horizon``, ``net_arch``, ``n_critics``, ``device``, ``seed``...).
+    :param kwargs: the other :class:`FQE` arguments (``net_arch``, ``n_critics``, ``device``, ``seed``...).
     """
-    estimator = FQE(data, gamma=gamma, **kwargs)
+    return fqe_batched([policy_fn], data, n_steps, gamma, eval_data, **kwargs)[0]
+
+
+def fqe_batched(
+    policy_fns: Sequence[PolicyFn],
+    data: OfflineData,
+    n_steps: int | None = None,
+    gamma: float = 0.99,
+    eval_data: OfflineData | None = None,
+    **kwargs: Any,
+) -> list[FQEResult]:
+    """:func:`fqe` of many policies in one batched fit: the same results as one fit each, at a fraction of the cost."""
     initial = None if eval_data is None else eval_data.observations[eval_data.episode_starts]
-    estimator.set_policy(policy_fn, initial)
-    estimator.train(n_steps)
-    return estimator.estimate()
+    return FQE(data, gamma=gamma, n_steps=n_steps, **kwargs).fit(list(policy_fns), initial)
+
+
+def measure_batched_speedup(
+    n_policies: int = 20, n_steps: int = 500, n_transitions: int = 20_000, obs_dim: int = 11, action_dim: int = 3,
+    seed: int = 0, **kwargs: Any,
+) -> dict[str, float]:
+    """Wall time of one batched FQE fit of ``n_policies`` against as many separate fits, on the same device.
+
+    Synthetic data of Hopper's shapes (a time-limited random walk, 100-step episodes) and linear
+    tanh policies; both sides share one :class:`FQE` (its start computed before the clocks run) and
+    run exactly ``n_steps`` steps (no early stop). Returns both times and their ratio ``speedup``.
+    """
+    from gymnasium import spaces
+
+    rng = np.random.default_rng(seed)
+    obs = rng.normal(size=(n_transitions, obs_dim)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (n_transitions, action_dim)).astype(np.float32)
+    next_obs = (obs + 0.1 * rng.normal(size=obs.shape)).astype(np.float32)
+    ends = np.zeros(n_transitions, bool)
+    ends[99::100] = True
+    data = OfflineData.from_arrays(
+        obs, actions, -np.abs(obs[:, 0]), next_obs, np.zeros(n_transitions, bool), ends,
+        spaces.Box(-np.inf, np.inf, (obs_dim,)), spaces.Box(-1, 1, (action_dim,)),
+    )  # fmt: skip
+    weights = [rng.normal(size=(obs_dim, action_dim)) / np.sqrt(obs_dim) for _ in range(n_policies)]
+    policies = [lambda o, w=w: np.tanh(o @ w).astype(np.float32) for w in weights]
+    estimator = FQE(data, n_steps=n_steps, tolerance=0.0, seed=seed, **{"device": "cpu", **kwargs})
+    estimator.start()
+    began = time.perf_counter()
+    estimator.fit(policies)
+    batched = time.perf_counter() - began
+    began = time.perf_counter()
+    for policy in policies:
+        estimator.fit([policy])
+    separate = time.perf_counter() - began
+    return {"n_policies": n_policies, "n_steps": n_steps, "batched_s": batched, "separate_s": separate,
+            "speedup": separate / batched}  # fmt: skip

@@ -1,8 +1,8 @@
 """Every off-policy signal of a model on a validation split: FQE, and the cheap ones beside it.
 
-- ``fqe_value`` / ``fqe_return`` / ``fqe_normalized_score``: :mod:`sb3_latent.ope.fitted_q` at the
-  held-out episodes' initial states, env reward units (discounted value, undiscounted return over
-  the time limit, its normalized score).
+- ``fqe_value`` and its 95% interval ``fqe_value_low`` / ``fqe_value_high``: :mod:`sb3_latent.ope.fitted_q`'s
+  discounted value at the held-out episodes' initial states, env reward units; ``fqe_converged``
+  (1 or 0), ``fqe_steps`` and ``fqe_target_updates`` say how the fit ended.
 - ``td_error``: root mean squared TD error of the algorithm's own critic on the held-out
   transitions, ``Q_j(s, a) - (r + gamma * (1 - terminated) * min_j Q'_j(s', pi(s')))`` over every
   critic j, in the critic's reward units (rewards as the critic learned them).
@@ -19,20 +19,20 @@ takes latents and decodes them inside).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 
 from sb3_latent.data import OfflineData
 from sb3_latent.ope.critics import NoCriticError, critic_values, require_critic, reward_units
-from sb3_latent.ope.fitted_q import FQE
+from sb3_latent.ope.fitted_q import FQE, FQEResult
 from sb3_latent.ope.policies import ModelPolicy, PolicyFn, policy_fn_of
 
 #: signal -> whether higher is better (for picking the OPE-best model)
 SIGNALS: dict[str, bool] = {
     "fqe_value": True,
-    "fqe_return": True,
-    "fqe_normalized_score": True,
+    "fqe_value_low": True,
     "td_error": False,
     "q_initial": True,
     "q_initial_env": True,
@@ -87,16 +87,18 @@ def critic_signals(model: Any, policy: ModelPolicy, data: OfflineData) -> dict[s
 
 
 class OffPolicyEvaluator:
-    """All signals of models on one validation split; FQE's critic is kept between calls (warm start).
+    """All signals of models on one validation split; every FQE fit starts from the same state.
+
+    One :class:`~sb3_latent.ope.FQE` holds the fitted data and the shared start (the behaviour's
+    Monte-Carlo fit, computed once); each model, or each batch of models (:meth:`evaluate_many`,
+    one batched network), gets the same budget from it: no warm start from an earlier model.
 
     :param validation: held-out episodes (rewards in the units the evaluated models trained on).
     :param fqe_data: transitions FQE fits on (the training split or the whole dataset); default ``validation``.
-    :param fqe_steps: FQE gradient steps per evaluation.
-    :param fqe_initial_steps: FQE steps of the first evaluation, which starts from scratch (default ``fqe_steps``).
-    :param warm_start: keep FQE's critic from one evaluation to the next (the previous policy's Q
-        is close to the next one's when the policies are successive checkpoints); False refits each time.
+    :param fqe_steps: FQE's budget in gradient steps (a cap); None: its default from gamma
+        (:func:`~sb3_latent.ope.fitted_q.default_n_target_updates`), with the early stop.
     :param gamma: FQE's discount; default the model's ``gamma``.
-    :param fqe_kwargs: other :class:`~sb3_latent.ope.FQE` arguments (``net_arch``, ``batch_size``, ``seed``...).
+    :param fqe_kwargs: other :class:`~sb3_latent.ope.FQE` arguments (``net_arch``, ``n_critics``, ``seed``...).
     :param device: FQE's device; ``"auto"``: the model's.
     """
 
@@ -104,44 +106,55 @@ class OffPolicyEvaluator:
         self,
         validation: OfflineData,
         fqe_data: OfflineData | None = None,
-        fqe_steps: int = 2_000,
-        fqe_initial_steps: int | None = None,
-        warm_start: bool = True,
+        fqe_steps: int | None = None,
         gamma: float | None = None,
         fqe_kwargs: dict[str, Any] | None = None,
         device: str = "auto",
     ):
-        if fqe_steps < 0 or (fqe_initial_steps is not None and fqe_initial_steps < 0):
-            raise ValueError(f"FQE steps must be >= 0, got {fqe_steps} / {fqe_initial_steps}.")
+        if fqe_steps is not None and fqe_steps < 0:
+            raise ValueError(f"FQE steps must be >= 0, got {fqe_steps}.")
         self.validation, self.fqe_data = validation, fqe_data if fqe_data is not None else validation
-        self.fqe_steps, self.warm_start, self.gamma, self.device = int(fqe_steps), warm_start, gamma, device
-        self.fqe_initial_steps = self.fqe_steps if fqe_initial_steps is None else int(fqe_initial_steps)
+        self.fqe_steps, self.gamma, self.device = fqe_steps, gamma, device
         self.fqe_kwargs = dict(fqe_kwargs or {})
         self.fqe: FQE | None = None
+        #: the FQE results of the last call, one per model (their convergence curves)
+        self.last_fqe: list[FQEResult] = []
+
+    def _estimator(self, model: Any) -> FQE:
+        device = getattr(model, "device", "auto") if self.device == "auto" else self.device
+        gamma = float(self.gamma if self.gamma is not None else getattr(model, "gamma", 0.99))
+        if self.fqe is None or self.fqe.gamma != gamma:
+            self.fqe = FQE(self.fqe_data, gamma=gamma, n_steps=self.fqe_steps, device=device, **self.fqe_kwargs)
+        return self.fqe
 
     def evaluate(self, model: Any, env: Any = None, policy_fn: PolicyFn | None = None) -> dict[str, float]:
-        """Every signal of ``model`` (see the module docstring), plus ``fqe_loss`` and ``fqe_steps`` (FQE's total).
+        """Every signal of ``model`` (see the module docstring), plus ``fqe_loss``.
 
         :param env: the env the model acts in (PLAS: its ``LatentActionWrapper``); default the model's.
         :param policy_fn: the policy FQE and the action distance judge; default ``policy_fn_of(model, env)``.
         """
-        policy = policy_fn_of(model, env)
-        fn = policy if policy_fn is None else policy_fn
-        steps = self.fqe_steps
-        if self.fqe is None or not self.warm_start:
-            device = getattr(model, "device", "auto") if self.device == "auto" else self.device
-            gamma = float(self.gamma if self.gamma is not None else getattr(model, "gamma", 0.99))
-            self.fqe = FQE(self.fqe_data, gamma=gamma, device=device, **self.fqe_kwargs)
-            steps = self.fqe_initial_steps
-        self.fqe.set_policy(fn, initial_observations(self.validation))
-        self.fqe.train(steps)
-        result = self.fqe.estimate()
-        return {
-            "fqe_value": result.value,
-            "fqe_return": result.episode_return,
-            "fqe_normalized_score": float("nan") if result.normalized_score is None else result.normalized_score,
-            **critic_signals(model, policy, self.validation),
-            "action_distance": action_distance(fn, self.validation),
-            "fqe_loss": result.loss,
-            "fqe_steps": float(result.n_steps),
-        }
+        return self.evaluate_many([(model, env)], None if policy_fn is None else [policy_fn])[0]
+
+    def evaluate_many(
+        self, models: Sequence[tuple[Any, Any]], policy_fns: Sequence[PolicyFn] | None = None
+    ) -> list[dict[str, float]]:
+        """:meth:`evaluate` of ``(model, env)`` pairs with one batched FQE fit (models of one gamma)."""
+        if not models:
+            return []
+        policies = [policy_fn_of(model, env) for model, env in models]
+        fns = list(policies if policy_fns is None else policy_fns)
+        self.last_fqe = self._estimator(models[0][0]).fit(fns, initial_observations(self.validation))
+        return [
+            {
+                "fqe_value": result.value,
+                "fqe_value_low": result.value_low,
+                "fqe_value_high": result.value_high,
+                **critic_signals(model, policy, self.validation),
+                "action_distance": action_distance(fn, self.validation),
+                "fqe_loss": result.loss,
+                "fqe_steps": float(result.n_steps),
+                "fqe_target_updates": float(result.n_target_updates),
+                "fqe_converged": float(result.converged),
+            }
+            for (model, _), policy, fn, result in zip(models, policies, fns, self.last_fqe, strict=True)
+        ]

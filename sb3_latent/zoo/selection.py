@@ -3,9 +3,10 @@
 With ``--ope`` (always with ``--no-env``), ``sb3-latent train`` holds out whole episodes
 (``--ope-fraction``, seeded by ``--seed``, recorded as ``ope_split.json``), trains on the rest, and
 evaluates the model every ``--eval-freq`` gradient steps with
-:class:`~sb3_latent.ope.OffPolicyEvalCallback` (FQE fitted on the whole dataset, the critic's TD
-error and initial Q and the action distance on the held-out episodes). ``--select-by ope`` makes the
-OPE-best model (by FQE's value) the run's ``best_model.zip``.
+:class:`~sb3_latent.ope.OffPolicyEvalCallback` (FQE fitted on the whole dataset, its value with a
+95% interval at the held-out episodes' starts, the critic's TD error and initial Q and the action
+distance on the held-out episodes). ``--select-by ope`` makes the OPE-best model (by FQE's value)
+the run's ``best_model.zip``.
 """
 
 from __future__ import annotations
@@ -40,16 +41,20 @@ def ope_callback(
     algo: Any, hyperparams: dict[str, Any], data: OfflineData, validation: OfflineData, run_dir: Path,
     model_env: Any, eval_freq: int, fqe_steps: int, verbose: int,
 ) -> Any:  # fmt: skip
-    """The run's :class:`~sb3_latent.ope.OffPolicyEvalCallback`, its data in the units the model trains on."""
+    """The run's :class:`~sb3_latent.ope.OffPolicyEvalCallback`, its data in the units the model trains on.
+
+    ``fqe_steps`` caps FQE's budget; the value ``--ope-fqe-steps`` defaults to (``TrainArgs``'s)
+    stands for FQE's own default budget, the one ``sb3-latent analyze ope`` uses.
+    """
     from sb3_latent.ope import OffPolicyEvalCallback
+    from sb3_latent.zoo.training import TrainArgs
 
     own = algo.split(hyperparams)[1]
     return OffPolicyEvalCallback(
         algo.prepare_data(validation, own),
         eval_freq=eval_freq,
         fqe_data=algo.prepare_data(data, own),
-        fqe_steps=fqe_steps,
-        fqe_initial_steps=5 * fqe_steps,
+        fqe_steps=None if fqe_steps == TrainArgs.ope_fqe_steps else fqe_steps,
         log_path=run_dir,
         best_model_save_path=run_dir,
         env=model_env,
@@ -59,7 +64,8 @@ def ope_callback(
 
 
 def ope_summary(callback: Any, run_dir: Path) -> dict[str, Any]:
-    """``summary.json``'s ``ope_*`` keys: the last evaluation's signals, the OPE-best step and its true score."""
+    """``summary.json``'s ``ope_*`` keys: the last evaluation's signals (FQE's value with its 95% interval),
+    the OPE-best step, its FQE interval and its true score."""
     from sb3_latent.ope import LOGGED, SPLIT_FILE
 
     def finite(x: Any) -> float | None:
@@ -74,6 +80,9 @@ def ope_summary(callback: Any, run_dir: Path) -> dict[str, Any]:
         ope_split=SPLIT_FILE,
         ope_selected_normalized_score=None,
     )
+    if callback.best_timestep in callback.timesteps:
+        best = callback.evaluations[callback.timesteps.index(callback.best_timestep)]
+        summary["ope_best_fqe_value_interval"] = [finite(best.get("fqe_value_low")), finite(best.get("fqe_value_high"))]
     evaluations = run_dir / "evaluations.npz"
     if callback.best_timestep is not None and evaluations.is_file():
         with np.load(evaluations) as ev:
