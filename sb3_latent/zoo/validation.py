@@ -56,6 +56,7 @@ from sb3_latent.zoo.rules import (
     subclass,
 )
 
+#: entries of ``policy_kwargs`` checked here (any policy: SB3's, LatentTD3Policy, DiffusionPolicy, BC's)
 POLICY_KWARGS_RULES: dict[str, Rule] = {
     "net_arch": NET_ARCH,
     "critic_net_arch": Sizes(),
