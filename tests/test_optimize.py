@@ -147,7 +147,7 @@ def test_without_an_env_the_objective_is_the_ope_estimate(pendulum_id, tmp_path)
     summary = json.loads((Path(trial.user_attrs["run_dir"]) / "summary.json").read_text())
     assert summary["evaluation"] == "ope" and summary["final_return"] is None
     key = trial.user_attrs["objective_key"]
-    assert key in ("final_ope_fqe_normalized_score", "final_ope_fqe_return")
+    assert key == "final_ope_fqe_value"
     assert trial.value == pytest.approx(summary[key])
     assert sorted(trial.intermediate_values) == [50, 100]
 

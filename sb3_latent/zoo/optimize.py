@@ -3,7 +3,7 @@
 Each trial is one ``sb3-latent train`` run with the settings that :mod:`sb3_latent.zoo.hyperparams_opt`
 samples, in ``LOG_DIR/optuna/STUDY/trial_N/``. Its objective is the run's final evaluation: the normalized
 score (the return for a dataset without reference scores); with ``--no-env`` (or a dataset that records no
-env), FQE's estimate of it on the held-out episodes. Every evaluation is reported to the trial, and the
+env), OPE's: FQE's estimate of the policy's discounted value (``summary.json``'s ``final_ope_fqe_value``). Every evaluation is reported to the trial, and the
 pruner stops trials below the median of the others at the same gradient step.
 
 The study lives in ``--storage``: SQLite by default (``sqlite:///LOG_DIR/optuna.db``), any SQLAlchemy URL
@@ -43,7 +43,7 @@ PRUNERS = ("median", "none")
 #: the logged key of each evaluation, the ``summary.json`` key of the final one; the first one the run has is used
 OBJECTIVES = {
     "rollouts": (("eval/normalized_score", "final_normalized_score"), ("eval/mean_reward", "final_return")),
-    "ope": (("ope/fqe_normalized_score", "final_ope_fqe_normalized_score"), ("ope/fqe_return", "final_ope_fqe_return")),
+    "ope": (("ope/fqe_value", "final_ope_fqe_value"),),  # FQE's discounted value at the episode starts
 }
 REPORT_DIR = "optuna"
 #: the study attributes a worker joining a study must agree with
