@@ -135,3 +135,19 @@ def test_success_rates_get_columns_only_when_a_cell_reports_one(tmp_path):
     assert "success" not in files["suite_md"].read_text()
     plain_files = write_report(plain, tmp_path / "plain")
     assert "success" not in plain_files["table_csv"].read_text() and "success" not in plain_files["table_md"].read_text()
+
+
+def test_a_cells_config_hash_ignores_where_it_runs_and_reports_but_not_what_it_computes():
+    from sb3_latent.benchmark.records import cell_config, config_sha256
+
+    cell = Cell(AlgoSpec("bc", "bc"), "sb3-latent/hopper/mixed-v0", 0)
+    plain = config_sha256(cell_config(cell, 100, ["--eval-freq", "10"]))
+    elsewhere = ["--device", "cuda", "--num-threads", "4", "--track", "--wandb-tags", "a", "b", "--eval-freq", "10",
+                 "--wandb-project-name", "p"]  # fmt: skip
+    assert config_sha256(cell_config(cell, 100, elsewhere)) == plain
+    assert config_sha256(cell_config(cell, 100, ["--eval-freq", "20"])) != plain
+    assert config_sha256(cell_config(cell, 200, ["--eval-freq", "10"])) != plain
+    variant = Cell(AlgoSpec.parse("bc_lr=bc:learning_rate=0.001"), "sb3-latent/hopper/mixed-v0", 0)
+    assert config_sha256(cell_config(variant, 100, ["--eval-freq", "10"])) != plain
+    zoo = cell_config(cell, 100)["zoo"]
+    assert zoo["entry"] == "bc.yml [sb3-latent/hopper/mixed-v0]" and zoo["values"]["n_timesteps"]

@@ -78,6 +78,26 @@ def test_train_flags_are_the_issue_contract():
         "--ope-fraction",
         "--ope-fqe-steps",
         "--select-by",
+        # experiment tracking (rl-zoo3's flags)
+        "--track",
+        "--wandb-project-name",
+        "--wandb-entity",
+        "--wandb-group",
+        "-tags",
+        "--wandb-tags",
+        # hyperparameter search with Optuna (rl-zoo3's flags)
+        "-optimize",
+        "--optimize-hyperparameters",
+        "--optimize",
+        "--n-trials",
+        "--max-total-trials",
+        "--sampler",
+        "--pruner",
+        "--n-startup-trials",
+        "--n-jobs",
+        "--n-evaluations",
+        "--storage",
+        "--study-name",
     }
     enjoy = {s for a in _subparsers()["enjoy"]._actions for s in a.option_strings}
     assert enjoy == {

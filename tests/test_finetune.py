@@ -523,7 +523,8 @@ def test_finetune_takes_trains_flags_and_shows_every_default(capsys):
     flags = {s for a in sub["finetune"]._actions for s in a.option_strings}
     shared = {"-f", "--log-folder", "--n-timesteps", "--seed", "--eval-freq", "--eval-episodes", "--hyperparams",
               "--device", "--num-threads", "-tb", "--tensorboard-log", "--no-progress", "--resume", "--exp-id",
-              "--keep-checkpoints"}  # fmt: skip
+              "--keep-checkpoints", "--track", "--wandb-project-name", "--wandb-entity", "--wandb-group", "-tags",
+              "--wandb-tags"}  # fmt: skip
     assert shared <= {s for a in sub["train"]._actions for s in a.option_strings}
     assert flags == shared | {"-h", "--help", "--run"}
     with pytest.raises(SystemExit):

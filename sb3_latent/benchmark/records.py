@@ -26,8 +26,10 @@ if TYPE_CHECKING:  # pragma: no cover
 CELLS_DIR = "cells"
 #: what a record keeps of a run folder (the files a run lacks are left out)
 RECORD_FILES = ("summary.json", "evaluations.npz", "progress.csv", "config.yml", "args.yml")
-#: train flags that change where or how fast a cell runs, not what it computes
-_NOT_CONFIG = ("--device", "--num-threads")
+#: train flags that change where or how fast a cell runs or where it reports, not what it computes: flag -> how
+#: many values follow it (None: all up to the next flag)
+_NOT_CONFIG = {"--device": 1, "--num-threads": 1, "--track": 0, "--wandb-project-name": 1, "--wandb-entity": 1,
+               "--wandb-group": 1, "--wandb-tags": None, "-tags": None}  # fmt: skip
 
 
 class RecordMismatch(ValueError):
@@ -60,14 +62,16 @@ def _zoo_entry(algo: str, dataset: str) -> dict[str, Any]:
 def cell_config(cell: Cell, n_timesteps: int, extra_args: Sequence[str] = ()) -> dict[str, Any]:
     """What a cell computes: its algorithm and variant settings, budget, train flags (not device or threads)
     and the zoo entry they resolve to. :func:`config_sha256` of this is the record's ``config_sha256``."""
-    flags, skip = [], False
-    for arg in extra_args:
-        if skip:
-            skip = False
-        elif arg in _NOT_CONFIG:
-            skip = True
+    flags, skip = [], 0
+    for arg in map(str, extra_args):
+        if arg in _NOT_CONFIG:
+            skip = _NOT_CONFIG[arg]
+            skip = -1 if skip is None else skip  # -1: every value up to the next flag
+        elif skip > 0 or (skip == -1 and not arg.startswith("-")):
+            skip -= skip > 0
         else:
-            flags.append(str(arg))
+            skip = 0
+            flags.append(arg)
     return {
         "algo": cell.spec.algo,
         "hyperparams": [list(kv) for kv in cell.spec.hyperparams],

@@ -87,8 +87,7 @@ def _run_finetune(args: argparse.Namespace) -> int:
         name = run_name(f"finetune-{Path(args.run).parent.name}", Path(args.run).name, args.seed)
         with tracked(TrackSettings.from_args(args), name, "finetune") as tracker:
             summary = finetune_run(finetune_args)
-            if tracker is not None:  # the logger of finetune_run is not streamed: its progress.csv is sent at the end
-                tracker.replay(Path(summary["run_dir"]))
+            if tracker is not None:  # the logger streamed its scalars; the curve and the summary go at the end
                 tracker.finish(summary)
     except KeyboardInterrupt:
         folder = f" -f {args.log_folder}" if args.log_folder else ""

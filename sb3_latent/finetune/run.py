@@ -46,6 +46,7 @@ from sb3_latent.zoo.runs import (
     run_ids,
     write_yaml,
 )
+from sb3_latent.zoo.tracking import attach as attach_reporters
 
 #: the fine-tuning settings of a run (:class:`FinetuneSettings` fields as given)
 FINETUNE_FILE = "finetune.yml"
@@ -214,6 +215,7 @@ def finetune_run(args: FinetuneArgs | None = None, **kwargs: Any) -> dict[str, A
     resumed_from = None if checkpoint is None else int(model.num_timesteps)
     tb_dir = Path(args.tensorboard_log) / folder_algo / run_dir.name if args.tensorboard_log else None
     model.set_logger(make_logger(run_dir, args.verbose, tb_dir, keep_until=resumed_from))
+    attach_reporters(model.logger, run_dir)  # --track's W&B run (sb3_latent.zoo.tracking)
     eval_env = spec.wrap_env(run_env(source_args, **env_kwargs), run_dir, hp)
     model = finetune(
         model, env, data, int(args.n_timesteps), settings, eval_env=vec_env(eval_env, seed + 10_000),

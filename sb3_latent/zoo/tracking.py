@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import contextvars
-import csv
 import json
-import math
 import numbers
 import time
 from collections.abc import Callable, Iterator
@@ -184,25 +182,6 @@ def evaluation_rows(run_dir: Path) -> tuple[list[str], list[list[float]]]:
     return columns, [[float(x) for x in row] for row in zip(*series, strict=True)]
 
 
-def progress_rows(run_dir: Path, after: int | None = None) -> Iterator[tuple[int, dict[str, float]]]:
-    """``progress.csv``'s rows as (step, numbers), the step from ``time/total_timesteps``; rows after ``after``."""
-    path = run_dir / "progress.csv"
-    if not path.is_file():
-        return
-    with path.open(newline="") as f:
-        for row in csv.DictReader(f):
-            values = {}
-            for key, text in row.items():
-                try:
-                    values[key] = float(text)
-                except (TypeError, ValueError):
-                    continue
-            step = values.get("time/total_timesteps")
-            if step is None or not math.isfinite(step) or (after is not None and step <= after):
-                continue
-            yield int(step), values
-
-
 class Tracker:
     """One W&B run of one run folder: :meth:`output_format` streams the logger, :meth:`finish` adds the summary.
 
@@ -234,12 +213,6 @@ class Tracker:
         """The output format for the run folder's logger (a :func:`reporting` factory)."""
         self.set_run_dir(run_dir)
         return WandbOutputFormat(self.run)
-
-    def replay(self, run_dir: Path) -> None:
-        """Send ``progress.csv`` of a run whose logger was not streamed (``finetune``), row by row at its step."""
-        self.set_run_dir(run_dir)
-        for step, values in progress_rows(self.run_dir):
-            self.run.log(values, step=step)
 
     def finish(self, summary: dict[str, Any] | None = None, exit_code: int = 0) -> None:
         """The evaluation curve and ``summary`` (default: the run folder's ``summary.json``), then close the run."""

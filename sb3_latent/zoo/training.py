@@ -187,9 +187,11 @@ def _finish_message(run_dir: Path, summary: dict[str, Any]) -> str:
         # offline policies can collapse late; the evaluation callback kept the best one
         text += (f". The final evaluation is far below the best ({best:.1f}): {BEST_MODEL} holds the best "
                  "model (`sb3-latent export RUN --model best` exports it)")  # fmt: skip
-    if summary.get("final_ope_fqe_return") is not None:
-        text += (f"; OPE (FQE) estimates the final policy's return at {summary['final_ope_fqe_return']:.1f}, "
-                 f"the best at step {summary['ope_best_timestep']}")  # fmt: skip
+    if summary.get("final_ope_fqe_value") is not None:
+        low, high = summary.get("final_ope_fqe_value_low"), summary.get("final_ope_fqe_value_high")
+        interval = f" [{low:.1f}, {high:.1f}]" if low is not None and high is not None else ""
+        text += (f"; OPE (FQE) values the final policy at {summary['final_ope_fqe_value']:.1f}{interval} (discounted, "
+                 f"at the episode starts), the best at step {summary['ope_best_timestep']}")  # fmt: skip
     return text + "."
 
 
