@@ -39,7 +39,7 @@ from sb3_latent.zoo.keys import PLAS_KEYS
 from sb3_latent.zoo.registry import ALGOS, get_algo
 
 CONFIG_DIR = config_dirs()[0]
-CONFIG_ALGOS = ("plas", "plas_p", "dqs", "diffusion_ql", "diffusion_bc", "bc", "td3", "td3bc", "iql")
+CONFIG_ALGOS = tuple(ALGOS)  # every registered algorithm has a zoo config
 
 #: tiny networks and budgets per algorithm kind, so a whole run takes a second or two
 TINY = {

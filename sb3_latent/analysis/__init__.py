@@ -51,7 +51,7 @@ _MODULES = {
     ],
     "tables": ["SweepReport"],
     "ope": ["FQE_FITS", "ope_markdown", "ope_run", "selection_rows", "write_ope_report"],
-    # names the analyses use, importable from here as before the split
+    # names the analyses' users need beside them (the error they raise, the run loader)
     "sb3_latent.zoo.config": ["ConfigError"],
     "sb3_latent.zoo.runs": ["load_run"],
 }  # fmt: skip

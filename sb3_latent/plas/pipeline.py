@@ -6,7 +6,7 @@
 ``variant`` picks the TD3 that acts in the CVAE's latent space:
 
 - ``"stock"``: SB3's own ``TD3`` with :class:`LatentTD3Policy`, whose critic judges the decoded
-  action ``Q(s, D(s, z))`` (the default: within noise of the reference, benchmarks/README.md);
+  action ``Q(s, D(s, z))`` (the default; benchmarks/README.md compares the two on the suite);
 - ``"reference"``: :class:`~sb3_latent.plas.PLAS`, the paper's update exactly;
 - ``"latent_critic"``: stock ``TD3`` with a plain latent critic ``Q(s, z)``.
 
@@ -27,6 +27,7 @@ from stable_baselines3.common.utils import get_device
 from sb3_latent.atomic import atomic_copy
 from sb3_latent.data import OfflineData
 from sb3_latent.models.cvae import ConditionalVAE
+from sb3_latent.offline import OFFLINE_DEFAULTS
 from sb3_latent.plas.agent import CVAE_FILE
 from sb3_latent.plas.buffers import LatentReplayBuffer
 from sb3_latent.plas.cache import cached_cvae, cvae_settings, default_cache_dir
@@ -36,7 +37,7 @@ from sb3_latent.plas.policies import LatentTD3Policy
 from sb3_latent.plas.wrapper import LatentActionWrapper
 
 VARIANTS = ("reference", "stock", "latent_critic")
-#: the TD3 stage's settings in the reference code (../shared/specs/plas.md), also for stock TD3;
+#: the TD3 stage's settings in the reference code (Wenxuan-Zhou/PLAS, ``algos.py``), also for stock TD3;
 #: LatentTD3Policy's actor learns at 0.1 times learning_rate (critic 1e-3, actor 1e-4)
 TD3_DEFAULTS: dict[str, Any] = {"learning_rate": 1e-3, "batch_size": 100, "policy_delay": 1, "target_policy_noise": 0.0}
 
@@ -124,8 +125,8 @@ def make_plas(
     policy = td3_kwargs.pop("policy", LatentTD3Policy)
     if policy in ("LatentTD3Policy", "MlpPolicy"):
         policy = LatentTD3Policy  # stock TD3 knows no alias for it
-    # buffer_size=1: nothing dataset-sized is allocated; the latent buffer replaces it
-    td3_kwargs = {**TD3_DEFAULTS, "buffer_size": 1, "learning_starts": 0, **td3_kwargs}
+    # nothing dataset-sized is allocated (buffer_size 1): the latent buffer replaces it
+    td3_kwargs = {**TD3_DEFAULTS, **OFFLINE_DEFAULTS, **td3_kwargs}
     model = cls(
         policy, wrapped, seed=seed, device=device, verbose=verbose, policy_kwargs=policy_kwargs, **td3_kwargs
     )

@@ -16,12 +16,11 @@ from sb3_latent.cli_utils import (
 )
 from sb3_latent.registration import add_gym_packages_argument
 from sb3_latent.zoo.optimize import add_optimize_arguments
+from sb3_latent.zoo.registry import algo_help
 from sb3_latent.zoo.tracking import add_track_arguments
 
-ALGO_HELP = (
-    "plas, plas_p (with perturbation), dqs, diffusion_ql, diffusion_bc, td3bc (TD3+BC), iql, bc, td3 (plain offline TD3), "
-    "or any other SB3 / sb3-contrib off-policy algorithm by its SB3 name (sac, ddpg, tqc, crossq)"
-)
+#: ``--algo``'s help, read from the registry: a registered algorithm appears here with nothing else to edit
+ALGO_HELP = algo_help()
 
 
 class ZooHelpFormatter(HelpFormatter):
