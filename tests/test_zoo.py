@@ -527,6 +527,9 @@ def test_plas_runs_both_stages_and_reuses_the_cvae(hopper_id, tmp_path):
     # another CVAE setting: a new one
     third = _train(tmp_path, "plas", hopper_id, hyperparams={"cvae_learning_rate": 3e-4})
     assert third["cvae_cached"] is False and len([p for p in cache.iterdir() if p.is_dir()]) == 2
+    # cvae_seed null: one CVAE per run seed, as the reference code trains them
+    per_seed = [_train(tmp_path, "plas", hopper_id, seed=s, hyperparams={"cvae_seed": None})["cvae_path"] for s in (0, 1)]
+    assert per_seed[0] == first["cvae_path"] and per_seed[1] != per_seed[0]  # seed 0: the default cvae_seed's CVAE
 
     data = sd.load(hopper_id)
     own = {**PLAS_KEYS, **TINY["plas"]}

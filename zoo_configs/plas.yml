@@ -4,7 +4,8 @@
 # Keys: the TD3 stage's constructor arguments (PLAS / SB3 TD3), `policy_kwargs` for LatentTD3Policy, and
 #   n_timesteps        gradient steps of the TD3 stage
 #   cvae_*             the CVAE stage (a CVAE trained for the same dataset and cvae_* settings is reused
-#                      from LOG_DIR/cvae_cache/, whatever the seed)
+#                      from LOG_DIR/cvae_cache/); cvae_seed: the CVAE's seed, 0 (one CVAE for every run
+#                      seed) or null (the run's seed: one CVAE per seed, as the reference code)
 #   max_latent_action  bound of the latent box (2.0 in the reference code)
 #   variant            reference (the paper's update: critic on the dataset's actions, lambda-mixed
 #                      twin target), stock (stock TD3, critic on decoded actions) or latent_critic

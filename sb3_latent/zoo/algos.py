@@ -329,9 +329,15 @@ class PLASAlgo(Algo):
             keys["phi"] = 0.05
         return keys
 
-    def cvae_kwargs(self, own: dict[str, Any]) -> dict[str, Any]:
-        """``cvae_*`` keys -> ``make_plas``'s ``cvae_kwargs`` (``train_cvae``'s arguments)."""
+    def cvae_kwargs(self, own: dict[str, Any], run_seed: int | None = None) -> dict[str, Any]:
+        """``cvae_*`` keys -> ``make_plas``'s ``cvae_kwargs`` (``train_cvae``'s arguments).
+
+        ``cvae_seed: null`` trains the CVAE with the run's own seed: one CVAE per seed, as the reference code
+        (a CVAE shared by every seed makes one bad CVAE fail them all alike).
+        """
         kwargs = {k[len("cvae_") :]: v for k, v in own.items() if k.startswith("cvae_") and k != "cvae_n_timesteps"}
+        if kwargs.get("seed") is None:
+            kwargs["seed"] = 0 if run_seed is None else int(run_seed)
         return {**kwargs, "n_steps": own["cvae_n_timesteps"]}
 
     def _latent(self, hyperparams: dict[str, Any]) -> dict[str, float]:
@@ -350,7 +356,7 @@ class PLASAlgo(Algo):
         setup = make_plas(
             self.prepare_data(data, own),  # the CVAE's cache key ignores rewards: scaled ones reuse it
             variant=own["variant"],
-            cvae_kwargs=self.cvae_kwargs(own),
+            cvae_kwargs=self.cvae_kwargs(own, opts.seed),
             cache_dir=opts.cache_dir or Path(opts.run_dir) / "cvae_cache",
             normalize_observations=own["normalize_observations"],
             env=env,

@@ -109,7 +109,7 @@ RULES: dict[str, Rule] = {
     "cvae_hidden_sizes": Sizes(min_len=1),
     "cvae_latent_dim": nullable(POSITIVE_INT),
     "cvae_kl_weight": NON_NEGATIVE,
-    "cvae_seed": NON_NEGATIVE_INT,
+    "cvae_seed": nullable(NON_NEGATIVE_INT),  # null: the run's seed
     "max_latent_action": POSITIVE,
     "phi": NON_NEGATIVE,
     "lmbda": UNIT,
