@@ -15,7 +15,7 @@ ALGO ?= plas
 # 3 of the 6 runs fell below it by 30k (benchmarks/README.md, "suite grid").
 DEMO_STEPS ?= 10000
 
-.PHONY: demo test install install-dev lint bench clean datasets
+.PHONY: demo test install install-dev lint bench clean datasets test-min
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -39,7 +39,7 @@ $(VENV)/.installed: pyproject.toml $(VENV)/.torch
 	touch $@
 
 $(VENV)/.installed-dev: pyproject.toml $(VENV)/.torch
-	$(BIN)/pip install -e ".[dev,robotics,distributed,zoo,export,parquet,peers,track,optimize]"
+	$(BIN)/pip install -e ".[dev,robotics,distributed,zoo,export,parquet,peers,stats,track,optimize]"
 	$(BIN)/pip install --no-deps "d3rlpy==$(D3RLPY_VERSION)"
 	touch $@ $(VENV)/.installed
 
@@ -58,6 +58,31 @@ datasets: $(VENV)/.installed
 test: $(VENV)/.installed-dev
 	$(BIN)/python -m pytest tests
 
+# The lowest versions pyproject.toml declares, tested: a separate venv with torch $(TORCH_VERSION) (a CPU build:
+# a local wheel, else PyTorch's CPU index; never the lower bound, which would pull a CUDA build from
+# PyPI), then every other direct dependency at exactly its lower bound (.ci/lowest_pins.py), the
+# package without its requirements, and a fast part of the suite (no optional extras needed; of the zoo's
+# every-config-entry test only the bundled dataset's entries: the others' spaces need the robotics extra).
+VENV_MIN ?= .venv-min
+MIN_TESTS ?= tests/test_data.py tests/test_from_arrays.py tests/test_import.py tests/test_log_files.py \
+	tests/test_latent_wrapper.py tests/test_cvae.py tests/test_diffusion_model.py tests/test_contract.py \
+	tests/test_offline.py tests/test_td3bc_iql.py tests/test_dqs.py tests/test_plas.py tests/test_zoo.py tests/test_bad_values.py
+$(VENV_MIN)/.installed: pyproject.toml .ci/lowest_pins.py
+	rm -rf $(VENV_MIN)
+	$(PYTHON) -m venv $(VENV_MIN)
+	$(VENV_MIN)/bin/pip install --upgrade pip
+	$(VENV_MIN)/bin/pip install --no-deps --no-index "torch==$(TORCH_VERSION)" >/dev/null 2>&1 \
+		|| $(VENV_MIN)/bin/pip install "torch==$(TORCH_VERSION)" --index-url $(TORCH_CPU_INDEX) --extra-index-url https://pypi.org/simple
+	$(PYTHON) .ci/lowest_pins.py --torch $(TORCH_VERSION) > $(VENV_MIN)/lowest.txt
+	$(VENV_MIN)/bin/pip install -r $(VENV_MIN)/lowest.txt "pytest>=8"
+	$(VENV_MIN)/bin/pip install --no-deps -e .
+	$(VENV_MIN)/bin/pip check
+	touch $@
+
+test-min: $(VENV_MIN)/.installed
+	@echo "test-min: the lowest versions:" $$(cat $(VENV_MIN)/lowest.txt)
+	$(VENV_MIN)/bin/python -m pytest $(MIN_TESTS) -q -p no:cacheprovider -k "not every_config_entry_builds_its_model or sb3-latent"
+
 # Speed tables (minutes; run on an idle machine: spinning OpenMP workers are fastest there).
 # The score grid's command is in benchmarks/README.md.
 bench: $(VENV)/.installed-dev
@@ -69,4 +94,4 @@ lint: $(VENV)/.installed-dev
 	$(BIN)/python -m ruff check sb3_latent tests benchmarks
 
 clean:
-	rm -rf $(VENV) *.egg-info logs
+	rm -rf $(VENV) $(VENV_MIN) *.egg-info logs

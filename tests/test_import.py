@@ -111,12 +111,12 @@ def test_parquet_with_list_columns(minari_root, tmp_path):
     _same(sd.load("imp/plant/parquet-v0"), _quiet(from_arrays, **log))
 
 
-def test_parquet_without_pandas_says_what_to_install(minari_root, tmp_path, monkeypatch, capsys):
+def test_parquet_without_pyarrow_says_what_to_install(minari_root, tmp_path, monkeypatch, capsys):
     (tmp_path / "plant.parquet").write_bytes(b"PAR1")
-    monkeypatch.setitem(sys.modules, "pandas", None)  # import pandas raises ImportError
+    monkeypatch.setitem(sys.modules, "pyarrow", None)  # import pyarrow raises ImportError (pandas is a requirement)
     assert main(["import", str(tmp_path / "plant.parquet"), "--dataset", "imp/plant/nopd-v0"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "pip install pandas pyarrow" in err
+    assert "\n" not in err and "pip install pyarrow" in err
 
 
 def _npz(tmp_path, **change):

@@ -29,8 +29,8 @@ from sb3_latent._lazy import lazy_getattr
 
 # - :mod:`~sb3_latent.benchmark.grid`: the cells and running them on Ray;
 # - :mod:`~sb3_latent.benchmark.records`: the committed record of each finished cell, and its hashes;
-# - :mod:`~sb3_latent.benchmark.report`: tables, CSV and plots of the results;
-# - :mod:`~sb3_latent.benchmark.aggregates`: IQM, bootstrap CIs, probability of improvement (rliable style);
+# - :mod:`~sb3_latent.benchmark.report`: tables (pandas), CSV and plots of the results;
+# - :mod:`~sb3_latent.benchmark.aggregates`: IQM, bootstrap CIs, probability of improvement, profiles (rliable);
 # - :mod:`~sb3_latent.benchmark.cli`: ``sb3-latent benchmark`` and the flags every grid command shares.
 
 #: public name -> module holding it; loaded on first use, so `sb3-latent --help` stays quick (no torch)

@@ -1,30 +1,31 @@
 """The grid's report: one row per (dataset, algorithm) over seeds, as Markdown and CSV, curves and bars,
-and across datasets the suite table with rliable-style aggregates (:mod:`sb3_latent.benchmark.aggregates`).
+and across datasets the suite table with rliable's aggregates and figures (:mod:`sb3_latent.benchmark.aggregates`).
+
+The tables are pandas frames (one row per cell, grouped by dataset and algorithm); Markdown is
+written by :func:`markdown_table`.
 
 A fine-tune grid's rows and table are :mod:`sb3_latent.benchmark.online`'s; its curves are against env steps.
 """
 
 from __future__ import annotations
 
-import csv
 import json
+import sys
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pandas as pd
 
 if TYPE_CHECKING:
     from sb3_latent.benchmark.grid import CellResult
 
 
-def mean_std(values: list[float | None]) -> tuple[float, float]:
-    """Mean and population std of the values that are not None (NaN, NaN when none is)."""
-    arr = np.asarray([v for v in values if v is not None], dtype=np.float64)
-    if arr.size == 0:
-        return float("nan"), float("nan")
-    return float(arr.mean()), float(arr.std())
+#: the statuses of a cell whose run finished (``skipped``: finished by an earlier grid)
+FINISHED = ("done", "skipped")
+KEYS = ["dataset", "algo"]
 
 
 def group_cells(
@@ -34,7 +35,40 @@ def group_cells(
     groups: dict[tuple[str, str], list[CellResult]] = {}
     for r in results:
         groups.setdefault((r.cell.dataset, r.cell.algo), []).append(r)
-    return {key: (group, [r.summary for r in group if r.status in ("done", "skipped")]) for key, group in groups.items()}
+    return {key: (group, [r.summary for r in group if r.status in FINISHED]) for key, group in groups.items()}
+
+
+def cells_frame(results: Sequence[CellResult]) -> pd.DataFrame:
+    """One row per cell, in the grid's order: ``dataset``, ``algo``, ``status`` and a finished cell's summary values."""
+    rows = [{**(r.summary if r.status in FINISHED else {}), "dataset": r.cell.dataset, "algo": r.cell.algo,
+             "status": r.status} for r in results]  # fmt: skip
+    return pd.DataFrame(rows, columns=None if rows else [*KEYS, "status"])
+
+
+def grouped_stats(frame: pd.DataFrame, columns: dict[str, str], among: pd.Series | None = None) -> pd.DataFrame:
+    """Per (dataset, algo) of ``frame`` (every group, in order) the mean and population std over its finished cells.
+
+    :param columns: output name -> summary key: columns ``<name>_mean`` and ``<name>_std`` (NaN where no
+        finished cell has a value; a key no cell has is all NaN).
+    :param among: a mask of ``frame``'s rows to take the values from (default: the finished cells).
+    """
+    index = pd.MultiIndex.from_frame(frame[KEYS].drop_duplicates())
+    ok = frame[frame["status"].isin(FINISHED) if among is None else among]
+    values = ok.reindex(columns=[*KEYS, *columns.values()]).set_index(KEYS).astype(np.float64)
+    groups = values.groupby(level=KEYS, sort=False)
+    # numpy's mean and population std (as papers report) of each group's values: pandas' own grouped
+    # reductions sum otherwise, and the committed tables' last digits would change
+    mean = groups.agg(lambda v: np.mean(v.dropna().to_numpy()) if v.notna().any() else np.nan)
+    std = groups.agg(lambda v: np.std(v.dropna().to_numpy()) if v.notna().any() else np.nan)
+    out = pd.DataFrame(index=index)
+    for name, key in columns.items():
+        out[f"{name}_mean"], out[f"{name}_std"] = mean[key].reindex(index), std[key].reindex(index)
+    return out
+
+
+def group_counts(frame: pd.DataFrame, mask: pd.Series) -> pd.Series:
+    """Per (dataset, algo) of ``frame`` (every group, in order) how many of its cells ``mask`` marks."""
+    return mask.groupby([frame["dataset"], frame["algo"]], sort=False).sum().astype(int)
 
 
 #: summary.json's success rates (goal envs: fractions of evaluation episodes) -> the row keys they aggregate to
@@ -53,40 +87,60 @@ def aggregate(results: Sequence[CellResult]) -> list[dict[str, Any]]:
     ``final_success_std``, ``best_success_mean`` and ``best_success_std`` (fractions, as in
     ``summary.json``; NaN for a row whose cells report none); otherwise those keys are absent.
     """
-    success = has_success_rates(results)
-    rows = []
-    for (dataset, algo), (group, ok) in group_cells(results).items():
-        final = mean_std([s.get("final_normalized_score") for s in ok])
-        best = mean_std([s.get("best_normalized_score") for s in ok])
-        ret = mean_std([s.get("final_return") for s in ok])
-        rates: dict[str, float] = {}
-        for key, name in SUCCESS_KEYS.items() if success else ():
-            rates[f"{name}_mean"], rates[f"{name}_std"] = mean_std([s.get(key) for s in ok])
-        rows.append(
-            {
-                "dataset": dataset,
-                "algo": algo,
-                "seeds": len(ok),
-                "failed": sum(r.status == "failed" for r in group),
-                "missing": sum(r.status == "missing" for r in group),
-                "final_score_mean": final[0],
-                "final_score_std": final[1],
-                "best_score_mean": best[0],
-                "best_score_std": best[1],
-                "final_return_mean": ret[0],
-                "final_return_std": ret[1],
-                **rates,
-                "gradient_steps_per_s": mean_std([s.get("gradient_steps_per_s") for s in ok])[0],
-                "wall_s": mean_std([s.get("wall_s") for s in ok])[0],
-                "peak_memory_mb": max([s.get("peak_memory_mb") or 0.0 for s in ok], default=float("nan")),
-            }
-        )
-    return rows
+    if not results:
+        return []
+    frame = cells_frame(results)
+    finished = frame["status"].isin(FINISHED)
+    rates = {name: key for key, name in SUCCESS_KEYS.items()} if has_success_rates(results) else {}
+    scores = grouped_stats(
+        frame, {"final_score": "final_normalized_score", "best_score": "best_normalized_score", "final_return": "final_return", **rates}
+    )
+    speed = grouped_stats(frame, {"gradient_steps_per_s": "gradient_steps_per_s", "wall_s": "wall_s"})
+    memory = frame[finished].reindex(columns=[*KEYS, "peak_memory_mb"]).set_index(KEYS).astype(np.float64).fillna(0.0)
+    table = pd.DataFrame(
+        {
+            "seeds": group_counts(frame, finished),
+            "failed": group_counts(frame, frame["status"] == "failed"),
+            "missing": group_counts(frame, frame["status"] == "missing"),
+            **scores,
+            "gradient_steps_per_s": speed["gradient_steps_per_s_mean"],
+            "wall_s": speed["wall_s_mean"],
+            "peak_memory_mb": memory.groupby(level=KEYS, sort=False)["peak_memory_mb"].max(),
+        },
+        index=scores.index,
+    )
+    return table.reset_index().to_dict("records")
 
 
-def _percent(mean: float, std: float) -> str:
-    """A success rate (fraction) as ``80 ± 10`` percent; ``-`` when no cell of the row reports one."""
-    return "-" if not np.isfinite(mean) else f"{100 * mean:.0f} ± {100 * std:.0f}"
+def markdown_table(frame: pd.DataFrame, align: Sequence[str] | None = None) -> str:
+    """``frame`` (cells as text) as a Markdown table: its columns as the header, one unpadded line per row.
+
+    Not ``DataFrame.to_markdown``: that needs tabulate and pads every cell to its column's width, so a
+    changed value would rewrite every line of a committed table; here a row's diff is that row.
+    :param align: the separator cell per column (``---``, ``---:``); default ``---``.
+    """
+    def line(cells: Sequence[Any]) -> str:
+        return "| " + " | ".join(str(c) for c in cells) + " |"
+
+    separator = "|" + "|".join(align or ["---"] * len(frame.columns)) + "|"
+    return "\n".join([line(frame.columns), separator, *(line(row) for row in frame.itertuples(index=False))])
+
+
+def plus_minus(frame: pd.DataFrame, name: str, digits: int = 1) -> list[str]:
+    """``frame``'s ``<name>_mean`` and ``<name>_std`` columns as ``mean ± std`` texts."""
+    return [f"{m:.{digits}f} ± {s:.{digits}f}" for m, s in zip(frame[f"{name}_mean"], frame[f"{name}_std"], strict=True)]
+
+
+def seeds_text(frame: pd.DataFrame) -> list[str]:
+    """The seed count of each row, with its failed and not-yet-run cells when it has any."""
+    counts = frame[["seeds", "failed", "missing"]].fillna(0).astype(int)
+    return [f"{n}" + (f" ({f} failed)" if f else "") + (f" ({m} not run yet)" if m else "")
+            for n, f, m in counts.itertuples(index=False)]  # fmt: skip
+
+
+#: the columns of :func:`aggregate`'s rows that :func:`to_markdown` reads
+_TABLE_COLUMNS = ["dataset", "algo", "seeds", "failed", "missing", "final_score_mean", "final_score_std", "best_score_mean",
+                  "best_score_std", "final_return_mean", "final_return_std", "gradient_steps_per_s", "wall_s", "peak_memory_mb"]  # fmt: skip
 
 
 def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
@@ -96,25 +150,25 @@ def to_markdown(rows: Sequence[dict[str, Any]]) -> str:
     final return (``-`` for a row without); without any, the table is as before.
     """
     success = any("final_success_mean" in r for r in rows)
-    extra = " final success % | best success % |" if success else ""
-    head = f"| dataset | algorithm | final score | best score | final return |{extra} grad steps/s | wall s | peak MB | seeds |"
-    lines = [head, "|---|---|---|---|---|" + ("---|---|" if success else "") + "---|---|---|---|"]
-    for r in rows:
-        seeds = f"{r['seeds']}" + (f" ({r['failed']} failed)" if r["failed"] else "")
-        seeds += f" ({r['missing']} not run yet)" if r.get("missing") else ""
-        rates = ""
-        if success:
-            rates = " | ".join(
-                _percent(r.get(f"{name}_mean", float("nan")), r.get(f"{name}_std", float("nan")))
-                for name in SUCCESS_KEYS.values()
-            ) + " |"  # fmt: skip
-        lines.append(
-            f"| {r['dataset']} | {r['algo']} | {r['final_score_mean']:.1f} ± {r['final_score_std']:.1f} "
-            f"| {r['best_score_mean']:.1f} ± {r['best_score_std']:.1f} | {r['final_return_mean']:.0f} ± {r['final_return_std']:.0f} |"
-            + (f" {rates}" if success else "")
-            + f" {r['gradient_steps_per_s']:.1f} | {r['wall_s']:.0f} | {r['peak_memory_mb']:.0f} | {seeds} |"
-        )
-    return "\n".join(lines)
+    rates = [f"{name}_{stat}" for name in SUCCESS_KEYS.values() for stat in ("mean", "std")] if success else []
+    frame = pd.DataFrame(list(rows)).reindex(columns=[*_TABLE_COLUMNS, *rates])
+    table = pd.DataFrame({
+        "dataset": frame["dataset"],
+        "algorithm": frame["algo"],
+        "final score": plus_minus(frame, "final_score"),
+        "best score": plus_minus(frame, "best_score"),
+        "final return": plus_minus(frame, "final_return", 0),
+    })  # fmt: skip
+    for name in SUCCESS_KEYS.values() if success else ():
+        table[f"{name.replace('_', ' ')} %"] = [
+            "-" if not np.isfinite(m) else f"{100 * m:.0f} ± {100 * s:.0f}"
+            for m, s in zip(frame[f"{name}_mean"], frame[f"{name}_std"], strict=True)
+        ]
+    table["grad steps/s"] = frame["gradient_steps_per_s"].map("{:.1f}".format)
+    table["wall s"] = frame["wall_s"].map("{:.0f}".format)
+    table["peak MB"] = frame["peak_memory_mb"].map("{:.0f}".format)
+    table["seeds"] = seeds_text(frame)
+    return markdown_table(table)
 
 
 def task_scores(results: Sequence[CellResult], key: str = "final_normalized_score") -> dict[str, dict[str, list[float]]]:
@@ -125,7 +179,7 @@ def task_scores(results: Sequence[CellResult], key: str = "final_normalized_scor
     return scores
 
 
-def _ci(estimate: tuple[float, float, float]) -> str:
+def _ci(estimate: Sequence[float]) -> str:
     return f"{estimate[0]:.1f} [{estimate[1]:.1f}, {estimate[2]:.1f}]"
 
 
@@ -134,61 +188,69 @@ def suite_markdown(
 ) -> str:
     """The suite's tables: final score per algorithm and dataset, aggregates with 95 % CIs, P(improvement) over ``baseline``.
 
-    Aggregates pool every seed of every dataset (an algorithm missing a dataset is left out of
-    them, and said so); CIs are percentile stratified-bootstrap intervals over ``reps`` replicates,
-    seeded, so the same runs give the same table. ``aggregates``: :func:`aggregate_algos` of the
-    final scores when the caller has them already (``write_report`` plots them too).
+    Aggregates (rliable's IQM, mean, median and optimality gap) pool every seed of every dataset, each
+    dataset weighing the same (an algorithm missing a dataset is left out of them, and said so); CIs
+    are percentile stratified-bootstrap intervals over ``reps`` replicates, seeded, so the same runs
+    give the same table. ``aggregates``: :func:`aggregate_algos` of the final scores when the caller
+    has them already (``write_report`` plots them too).
     """
-    from sb3_latent.benchmark.aggregates import aggregate_algos, probability_of_improvement
+    from sb3_latent.benchmark.aggregates import aggregate_algos, complete_algos, probability_of_improvement
 
     final, best = task_scores(results), task_scores(results, "best_normalized_score")
-    datasets = list(dict.fromkeys(r.cell.dataset for r in results))
-    planned = {key: len(group) for key, (group, _) in group_cells(results).items()}
+    frame = cells_frame(results)
+    per_dataset = grouped_stats(frame, {"final_score": "final_normalized_score"}).reset_index()
+    per_dataset["planned"] = group_counts(frame, frame["status"].notna()).to_numpy()
+    per_dataset["runs"] = [len(final.get(a, {}).get(d, [])) for d, a in zip(per_dataset["dataset"], per_dataset["algo"], strict=True)]
+    per_dataset["text"] = [
+        "-" if not runs else text + (f" ({runs} of {planned} seeds)" if runs < planned else "")
+        for text, runs, planned in zip(plus_minus(per_dataset, "final_score"), per_dataset["runs"], per_dataset["planned"], strict=True)
+    ]
+    datasets, algos = list(dict.fromkeys(per_dataset["dataset"])), list(final)
+    by_dataset = per_dataset.pivot(index="algo", columns="dataset", values="text").reindex(index=algos, columns=datasets)
     lines = [
         "Final normalized score, mean ± std over seeds (a cell with fewer finished seeds than planned says so):",
         "",
-        "| algorithm | " + " | ".join(datasets) + " |",
-        "|---|" + "---|" * len(datasets),
+        markdown_table(by_dataset.fillna("-").reset_index().rename(columns={"algo": "algorithm"})),
     ]
-    for algo, by_task in final.items():
-        cells = []
-        for dataset in datasets:
-            runs = by_task.get(dataset, [])
-            mean, std = mean_std(list(runs))
-            text = "-" if not runs else f"{mean:.1f} ± {std:.1f}"
-            expected = planned.get((dataset, algo), 0)
-            cells.append(text + (f" ({len(runs)} of {expected} seeds)" if runs and len(runs) < expected else ""))
-        lines.append(f"| {algo} | " + " | ".join(cells) + " |")
     rows, left_out = aggregates if aggregates is not None else aggregate_algos(final, reps=reps)
     best_rows = {r.algo: r for r in aggregate_algos(best, reps=reps)[0]}
+    table = pd.DataFrame({
+        "algorithm": [r.algo for r in rows],
+        "runs": [r.n_runs for r in rows],
+        "IQM final": [_ci(r.iqm) for r in rows],
+        "mean final": [_ci(r.mean) for r in rows],
+        "median final": [_ci(r.median) for r in rows],
+        "optimality gap final": [_ci(r.optimality_gap) for r in rows],
+        "IQM best": [_ci(best_rows[r.algo].iqm) if r.algo in best_rows else "-" for r in rows],
+    })  # fmt: skip
     lines += [
         "",
-        "Across datasets and seeds (every run's score pooled, each dataset weighing the same; 95 % stratified-bootstrap CIs, rliable style):",
+        "Across datasets and seeds (rliable: IQM of every run's score pooled, mean and median of the per-dataset means, "
+        "optimality gap below 100; each dataset weighing the same; 95 % stratified-bootstrap CIs):",
         "",
-        "| algorithm | runs | IQM final | mean final | median final | IQM best |",
-        "|---|---:|---|---|---|---|",
+        markdown_table(table, ["---", "---:", "---", "---", "---", "---", "---"]),
     ]
-    for r in rows:
-        iqm_best = _ci(best_rows[r.algo].iqm) if r.algo in best_rows else "-"
-        lines.append(f"| {r.algo} | {r.n_runs} | {_ci(r.iqm)} | {_ci(r.mean)} | {_ci(r.median)} | {iqm_best} |")
     if left_out:
         lines += ["", f"Not aggregated (a dataset without a finished run): {', '.join(left_out)}."]
-    complete = {r.algo for r in rows}
-    final = {algo: {t: runs for t, runs in by_task.items() if runs} for algo, by_task in final.items()}  # run tasks
+    complete = complete_algos(final)[0]
     if baseline in complete and len(complete) > 1:
+        others = [a for a in complete if a != baseline]
+        improvement = pd.DataFrame({
+            "algorithm": others,
+            f"P(algorithm > {baseline})": [
+                _ci([100 * v for v in probability_of_improvement(complete[a], complete[baseline], reps=reps)]) + " %"
+                for a in others
+            ],
+        })  # fmt: skip
         lines += ["", f"Probability of improvement over {baseline} (final scores; 0.5 = no difference):", "",
-                  "| algorithm | P(algorithm > " + baseline + ") |", "|---|---|"]  # fmt: skip
-        for algo in (a for a in final if a in complete and a != baseline):
-            lines.append(f"| {algo} | {_ci(tuple(100 * v for v in probability_of_improvement(final[algo], final[baseline], reps=reps)))} % |")
+                  markdown_table(improvement)]  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
 def to_csv(rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Write ``rows`` (dicts with the same keys) as a CSV file with a header; returns ``path``."""
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["dataset"])
-        writer.writeheader()
-        writer.writerows(rows)
+    """Write ``rows`` (dicts with the same keys) as a CSV file with a header (NaN as ``nan``); returns ``path``."""
+    frame = pd.DataFrame(list(rows)) if rows else pd.DataFrame(columns=["dataset"])
+    frame.to_csv(path, index=False, na_rep="nan")
     return path
 
 
@@ -258,20 +320,44 @@ def plot_bars(rows: Sequence[dict[str, Any]], path: Path) -> Path:
 
 
 def plot_aggregates(rows: Sequence[Any], path: Path) -> Path:
-    """rliable's interval-estimate plot: IQM and mean of the final scores per algorithm, 95 % bootstrap CIs as bars.
+    """rliable's interval-estimate figure: IQM, mean, median and optimality gap of the final scores, 95 % CIs.
 
     :param rows: the :class:`~sb3_latent.benchmark.aggregates.AlgoAggregate` s of the final scores.
     """
+    pyplot()
+    from rliable import plot_utils
+
+    from sb3_latent.benchmark.aggregates import METRICS
+
+    points = {r.algo: np.array([getattr(r, m)[0] for m in METRICS]) for r in rows}
+    cis = {r.algo: np.array([[getattr(r, m)[i] for m in METRICS] for i in (1, 2)]) for r in rows}
+    fig, _ = plot_utils.plot_interval_estimates(
+        points, cis, metric_names=["IQM", "Mean", "Median", "Optimality gap"], algorithms=[r.algo for r in rows][::-1],
+        xlabel="final normalized score", subfigure_width=3.4, row_height=0.5,
+        xlabel_y_coordinate=-0.45 / (0.5 * max(1, len(rows))),  # in figure heights: 0.45 in below the axes
+    )  # fmt: skip  # reversed: rliable draws the first algorithm at the bottom; the suite table's order, top down
+    # rliable lays the figure out itself (its x label sits below the axes): no tight_layout, a tight box
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    pyplot().close(fig)
+    return Path(path)
+
+
+def plot_profiles(scores: dict[str, dict[str, list[float]]], path: Path, reps: int = 2000) -> Path:
+    """rliable's performance profiles of the final scores: per algorithm the fraction of runs scoring above tau, 95 % CIs."""
     plt = pyplot()
-    fig, axes = plt.subplots(1, 2, figsize=(8, 0.4 * max(3, len(rows)) + 1), sharey=True)
-    y = np.arange(len(rows))
-    for ax, name in zip(axes, ("iqm", "mean"), strict=True):
-        est = np.array([getattr(r, name) for r in rows]).reshape(-1, 3)
-        ax.barh(y, est[:, 2] - est[:, 1], left=est[:, 1], height=0.6, alpha=0.5)
-        ax.plot(est[:, 0], y, "k|", markersize=12)
-        ax.set(xlabel=f"{'IQM' if name == 'iqm' else 'mean'} final normalized score")
-    axes[0].set_yticks(y, [r.algo for r in rows])
-    axes[0].invert_yaxis()  # the suite table's order, top down
+    from rliable import plot_utils
+
+    from sb3_latent.benchmark.aggregates import OPTIMAL_SCORE, performance_profiles
+
+    runs = [v for by_task in scores.values() for r in by_task.values() for v in r]
+    taus = np.linspace(min(0.0, *runs), max(OPTIMAL_SCORE, *runs), 101)
+    profiles, cis = performance_profiles(scores, taus, reps=reps)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    plot_utils.plot_performance_profiles(
+        profiles, taus, performance_profile_cis=cis, ax=ax, xlabel=r"final normalized score ($\tau$)",
+        ylabel=r"fraction of runs with score $> \tau$", labelsize="medium", ticklabelsize="medium",
+    )  # fmt: skip
+    ax.legend(fontsize=8)
     return save_figure(fig, path)
 
 
@@ -279,7 +365,8 @@ def write_report(results: Sequence[CellResult], out_dir: str | Path, baseline: s
     """Write ``table.md``, ``table.csv``, ``failures.md``, the curves and the bar chart into ``out_dir``.
 
     An offline grid with normalized scores also gets ``suite.md`` (:func:`suite_markdown`, with
-    ``baseline`` for the probability of improvement). A fine-tune grid's results
+    ``baseline`` for the probability of improvement) and rliable's figures, ``aggregates.png`` (interval
+    estimates) and ``profiles.png`` (performance profiles); without rliable those are skipped, said so. A fine-tune grid's results
     (``CellResult.online``) get its own table (:mod:`sb3_latent.benchmark.online`).
     """
     out = Path(out_dir)
@@ -295,12 +382,17 @@ def write_report(results: Sequence[CellResult], out_dir: str | Path, baseline: s
     to_csv(rows, files["table_csv"])
     plot_bars(rows, files["bars"])
     if not any(r.online for r in results) and any(runs for by in task_scores(results).values() for runs in by.values()):
-        files["suite_md"] = out / "suite.md"
-        from sb3_latent.benchmark.aggregates import aggregate_algos
+        try:
+            from sb3_latent.benchmark.aggregates import aggregate_algos
 
-        aggregates = aggregate_algos(task_scores(results))  # the bootstrap once, for the table and the plot
-        files["suite_md"].write_text(suite_markdown(results, baseline, aggregates=aggregates))
-        files["aggregates"] = plot_aggregates(aggregates[0], out / "aggregates.png")
+            aggregates = aggregate_algos(task_scores(results))  # the bootstrap once, for the table and the plot
+        except ImportError as exc:  # rliable is an extra: the tables above still stand
+            print(f"{out}: suite.md and its figures skipped, {exc}; then rerun with --report-only", file=sys.stderr)
+        else:
+            files["suite_md"] = out / "suite.md"
+            files["suite_md"].write_text(suite_markdown(results, baseline, aggregates=aggregates))
+            files["aggregates"] = plot_aggregates(aggregates[0], out / "aggregates.png")
+            files["profiles"] = plot_profiles(task_scores(results), out / "profiles.png")
     for path in plot_learning_curves(results, out):
         files[path.stem] = path
     failed = [r for r in results if r.status == "failed"]

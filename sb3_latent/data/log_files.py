@@ -1,7 +1,7 @@
 """Reading logged steps from ``.npz``, ``.csv`` and ``.parquet`` files into :func:`from_arrays`'s arguments.
 
 A file is read as a table of named arrays: the arrays of an ``.npz``, the columns of a CSV (a
-header row, then one row per step) or a Parquet file (needs pandas and pyarrow). Each field of
+header row, then one row per step; read by pandas) or a Parquet file (needs pyarrow too). Each field of
 :func:`~sb3_latent.data.from_arrays` is taken from the array of its key (default: the field's
 name), or, for observations and actions, from the columns ``PREFIX0, PREFIX1, ...`` in numeric
 order. The key ``none`` for terminations or truncations means the log has no such flags.
@@ -9,7 +9,6 @@ order. The key ``none`` for terminations or truncations means the log has no suc
 
 from __future__ import annotations
 
-import csv
 import re
 import zipfile
 from collections.abc import Mapping
@@ -25,14 +24,14 @@ FIELDS = ("observations", "actions", "rewards", "terminations", "truncations")
 FORMATS = (".npz", ".csv", ".parquet")
 #: a flag key meaning "not in the log": all False
 NO_KEY = "none"
-PARQUET_HINT = "reading Parquet needs pandas and pyarrow: pip install pandas pyarrow (or 'sb3-latent[parquet]')"
+PARQUET_HINT = "reading Parquet needs pyarrow: pip install pyarrow (or 'sb3-latent[parquet]')"
 
 
 def read_table(path: str | Path) -> dict[str, np.ndarray]:
     """The named arrays of a log file (npz arrays, or CSV/Parquet columns as (N,) or (N, k) arrays).
 
     :raises DatasetError: a missing or unreadable file, or an unknown suffix.
-    :raises ImportError: a Parquet file without pandas/pyarrow installed (:data:`PARQUET_HINT`).
+    :raises ImportError: a Parquet file without pyarrow installed (:data:`PARQUET_HINT`).
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -42,7 +41,6 @@ def read_table(path: str | Path) -> dict[str, np.ndarray]:
         raise DatasetError(f"{path}: no such file.")
     if suffix == ".parquet":
         try:
-            import pandas as pd
             import pyarrow  # noqa: F401 - pandas' Parquet engine
         except ImportError:
             raise ImportError(PARQUET_HINT) from None
@@ -52,26 +50,39 @@ def read_table(path: str | Path) -> dict[str, np.ndarray]:
                 return {k: npz[k] for k in npz.files}
         if suffix == ".csv":
             return _read_csv(path)
+        import pandas as pd
+
         frame = pd.read_parquet(path)
         return {str(c): _column(frame[c].to_numpy()) for c in frame.columns}
-    except (OSError, ValueError, zipfile.BadZipFile, csv.Error, UnicodeDecodeError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile, UnicodeDecodeError) as exc:
         if isinstance(exc, DatasetError):
             raise
         raise DatasetError(f"{path}: cannot read it as {suffix[1:]} ({type(exc).__name__}: {exc}).") from None
 
 
 def _read_csv(path: Path) -> dict[str, np.ndarray]:
-    with path.open(newline="", encoding="utf-8") as f:
-        reader = csv.reader(f)
-        header = next(reader, None)
-        if not header:
-            raise DatasetError(f"{path}: empty CSV; the first row must name the columns.")
-        rows = list(reader)
-    for i, row in enumerate(rows):
-        if len(row) != len(header):
-            raise DatasetError(f"{path}: line {i + 2} has {len(row)} fields, the header {len(header)}.")
-    columns = zip(*rows, strict=True) if rows else ([] for _ in header)
-    return {name.strip(): _parse(np.asarray(list(col), dtype=str)) for name, col in zip(header, columns, strict=True)}
+    """A CSV's columns read by pandas, every cell as text, then typed by :func:`_parse`."""
+    import pandas as pd
+
+    try:
+        # keep_default_na=False: an empty cell stays "" (then named as not a number); the python engine
+        # pads a row shorter than the header with None (the C engine with "", indistinguishable), so
+        # such a row is an error naming its line, as one longer than the header is
+        frame = pd.read_csv(path, dtype=str, keep_default_na=False, encoding="utf-8", engine="python")
+    except pd.errors.EmptyDataError:
+        raise DatasetError(f"{path}: empty CSV; the first row must name the columns.") from None
+    except pd.errors.ParserError as exc:
+        longer = re.search(r"Expected (\d+) fields in line (\d+), saw (\d+)", str(exc))
+        if longer is None:
+            raise
+        expected, line, saw = longer.groups()
+        raise DatasetError(f"{path}: line {line} has {saw} fields, the header {expected}.") from None
+    short = frame.isna().any(axis=1).to_numpy()
+    if short.any():
+        i = int(np.argmax(short))
+        fields = int(frame.iloc[i].notna().sum())
+        raise DatasetError(f"{path}: line {i + 2} has {fields} fields, the header {len(frame.columns)}.")
+    return {str(name).strip(): _parse(frame[name].to_numpy(dtype=str)) for name in frame.columns}
 
 
 def _parse(text: np.ndarray) -> np.ndarray:
