@@ -11,7 +11,8 @@
   leftovers of its folder when training starts (a new run or a resume) and whenever it prunes
   (:func:`remove_stale_checkpoint_files`).
 - :class:`DeferredInterrupt` holds Ctrl-C until the current chunk of gradient steps is done,
-  so the Ctrl-C checkpoint's step label equals the updates its weights have had.
+  so the Ctrl-C checkpoint's step label equals the updates its weights have had;
+  :func:`save_interrupt_checkpoint` writes that checkpoint (offline training and fine-tuning).
 """
 
 from __future__ import annotations
@@ -68,6 +69,16 @@ def latest_checkpoint(checkpoint_dir: str | Path) -> Path | None:
         warnings.warn(f"Skipping {path}: not a whole SB3 checkpoint (killed while writing?); using the previous one.",
                       stacklevel=2)  # fmt: skip
     return None
+
+
+def save_interrupt_checkpoint(model: Any, checkpoint_dir: str | Path, unit: str) -> Path:
+    """The Ctrl-C checkpoint: ``model`` saved at its step count in ``checkpoint_dir``, said on stderr.
+
+    :param unit: what a step is, for the message (``"gradient step"``, ``"env step"``).
+    """
+    path = save_model(model, checkpoint_path(checkpoint_dir, model.num_timesteps))
+    print(f"\nInterrupted at {unit} {model.num_timesteps}; checkpoint saved to {path}", file=sys.stderr)
+    return path
 
 
 class AtomicCheckpointCallback(CheckpointCallback):

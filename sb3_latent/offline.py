@@ -13,6 +13,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -27,13 +28,12 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.vec_env import VecEnv
 from typing_extensions import Self
 
-from sb3_latent.atomic import save_model
 from sb3_latent.checkpoints import (
     CHECKPOINT_PREFIX,
     AtomicCheckpointCallback,
     DeferredInterrupt,
-    checkpoint_path,
     latest_checkpoint,
+    save_interrupt_checkpoint,
 )
 from sb3_latent.data import DatasetError, OfflineData
 from sb3_latent.evaluation import OfflineEvalCallback, find_callbacks
@@ -126,6 +126,40 @@ def train_offline(
         (``eval_freq=0`` with this: only the final evaluation).
     :return: the trained model. ``model.offline_stats`` holds the measured gradient steps/s.
     """
+    buffer, score_fn = _training_buffer(model, data, eval_env)
+    if n_gradient_steps < 0:
+        raise ValueError(f"n_gradient_steps must be >= 0, got {n_gradient_steps}")
+    model.replay_buffer = buffer
+    eval_callback = None if eval_env is None else _eval_callback(
+        model, eval_env, score_fn, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, log_path=eval_log_path,
+        best_model_save_path=best_model_save_path, deterministic=deterministic_eval, resumed=not reset_num_timesteps,
+    )  # fmt: skip
+    own = _own_callbacks(eval_callback, checkpoint_dir, checkpoint_freq or eval_freq or 10_000, keep_checkpoints, best_step)
+    chained = CallbackList(_callback_list(callback) + own)
+    total_timesteps, chained_cb = model._setup_learn(
+        n_gradient_steps, chained, reset_num_timesteps, tb_log_name, progress_bar
+    )
+    chunk = math.gcd(chunk_size, *[f for f in [log_interval, *_period(chained)] if f > 0])
+    chained_cb.on_training_start(locals(), globals())
+    for cb in own:  # ours count from step 0 of the run, also when resuming
+        cb.n_calls = model.num_timesteps
+    progress = _Progress(model.num_timesteps, updates=model.num_timesteps)
+    try:
+        _run_chunks(model, chained_cb, total_timesteps, chunk, log_interval, progress,
+                    eval_callback if final_evaluation else None)  # fmt: skip
+    except KeyboardInterrupt:
+        _on_interrupt(model, checkpoint_dir, progress.updates)
+        raise
+    finally:
+        model.offline_stats = progress.stats(model, eval_callback)  # type: ignore[attr-defined]
+    chained_cb.on_training_end()
+    return model
+
+
+def _training_buffer(
+    model: OffPolicyAlgorithm, data: OfflineData | ReplayBuffer, eval_env: gym.Env | VecEnv | None
+) -> tuple[ReplayBuffer, Callable[[Any], Any] | None]:
+    """The replay buffer ``model`` trains on and the normalized-score function, its spaces checked against ``model``'s."""
     if isinstance(data, OfflineData):
         dataset_id = data.dataset_id
         buffer: ReplayBuffer = data.to_replay_buffer(device=model.device)
@@ -141,92 +175,125 @@ def train_offline(
             f"eval_env spaces ({eval_env.observation_space}, {eval_env.action_space}) do not match the model's "
             f"({model.observation_space}, {model.action_space}); evaluate on data.make_env() or the wrapper the model acts in."
         )
-    if n_gradient_steps < 0:
-        raise ValueError(f"n_gradient_steps must be >= 0, got {n_gradient_steps}")
-    model.replay_buffer = buffer
+    return buffer, score_fn
 
-    callbacks: list[BaseCallback] = list(callback) if isinstance(callback, list) else ([callback] if callback else [])
-    own: list[BaseCallback] = []  # ours count from step 0 of the run, also when resuming
-    eval_callback = None
-    if eval_env is not None:
-        eval_callback = OfflineEvalCallback(
-            eval_env,
-            score_fn=score_fn,
-            n_eval_episodes=n_eval_episodes,
-            eval_freq=eval_freq,
-            log_path=None if eval_log_path is None else str(eval_log_path),
-            best_model_save_path=None if best_model_save_path is None else str(best_model_save_path),
-            deterministic=deterministic_eval,
-            verbose=model.verbose,
-        )
-        if not reset_num_timesteps:
-            eval_callback.restore(model.num_timesteps)
-        own.append(eval_callback)
+
+def _callback_list(callback: BaseCallback | list[BaseCallback] | None) -> list[BaseCallback]:
+    return list(callback) if isinstance(callback, list) else ([callback] if callback else [])
+
+
+def _eval_callback(
+    model: OffPolicyAlgorithm, eval_env: gym.Env | VecEnv, score_fn: Callable[[Any], Any] | None, *,
+    n_eval_episodes: int, eval_freq: int, log_path: str | Path | None, best_model_save_path: str | Path | None,
+    deterministic: bool, resumed: bool,
+) -> OfflineEvalCallback:  # fmt: skip
+    """The run's evaluation; a resumed run's keeps the evaluations logged up to the checkpoint's step."""
+    callback = OfflineEvalCallback(
+        eval_env,
+        score_fn=score_fn,
+        n_eval_episodes=n_eval_episodes,
+        eval_freq=eval_freq,
+        log_path=None if log_path is None else str(log_path),
+        best_model_save_path=None if best_model_save_path is None else str(best_model_save_path),
+        deterministic=deterministic,
+        verbose=model.verbose,
+    )
+    if resumed:
+        callback.restore(model.num_timesteps)
+    return callback
+
+
+def _own_callbacks(
+    eval_callback: OfflineEvalCallback | None, checkpoint_dir: str | Path | None, checkpoint_freq: int,
+    keep_checkpoints: int | None, best_step: Callable[[], int | None] | None,
+) -> list[BaseCallback]:  # fmt: skip
+    """The evaluation and the periodic checkpoints (pruning keeps ``best_step()``'s, default the best evaluation's)."""
+    own: list[BaseCallback] = [] if eval_callback is None else [eval_callback]
     if checkpoint_dir is not None:
         own.append(
             AtomicCheckpointCallback(
-                checkpoint_freq or eval_freq or 10_000, str(checkpoint_dir), CHECKPOINT_PREFIX,
-                keep=keep_checkpoints,
+                checkpoint_freq, str(checkpoint_dir), CHECKPOINT_PREFIX, keep=keep_checkpoints,
                 best_step=best_step or (None if eval_callback is None else eval_callback.best_step),
             )
         )  # fmt: skip
-    chained = CallbackList(callbacks + own)
+    return own
 
-    total_timesteps, chained_cb = model._setup_learn(
-        n_gradient_steps, chained, reset_num_timesteps, tb_log_name, progress_bar
-    )
-    chunk = math.gcd(chunk_size, *[f for f in [log_interval, *_period(chained)] if f > 0])
-    chained_cb.on_training_start(locals(), globals())
-    for cb in own:
-        cb.n_calls = model.num_timesteps
 
-    start_step, train_s, t0 = model.num_timesteps, 0.0, time.perf_counter()
-    interrupt = DeferredInterrupt()
-    updates: int | None = model.num_timesteps  # updates the weights have had (None: unknown, inside train())
-    try:
-        with interrupt:
-            continue_training = True
-            while continue_training and model.num_timesteps < total_timesteps:
-                # realign to chunk boundaries after a resume, so events land on their step labels
-                k = min(chunk - model.num_timesteps % chunk, total_timesteps - model.num_timesteps)
-                chunk_end = model.num_timesteps + k
-                model._update_current_progress_remaining(model.num_timesteps, total_timesteps)
-                updates, tick = None, time.perf_counter()
-                model.train(gradient_steps=k, batch_size=model.batch_size)
-                updates, train_s = chunk_end, train_s + time.perf_counter() - tick
-                for _ in range(k):
-                    model.num_timesteps += 1
-                    if not chained_cb.on_step():
-                        continue_training = False
-                        break
-                model.num_timesteps = chunk_end  # also when a callback stopped mid-chunk: k updates were made
-                if log_interval > 0 and model.num_timesteps % log_interval == 0:
-                    _record_time(model, model.num_timesteps - start_step, train_s, time.perf_counter() - t0)
-                    model.logger.dump(step=model.num_timesteps)
-                if interrupt.pending:
-                    raise KeyboardInterrupt
-            if final_evaluation and eval_callback is not None:
-                eval_callback.evaluate_now()
-    except KeyboardInterrupt:
-        if checkpoint_dir is not None and updates == model.num_timesteps:
-            path = save_model(model, checkpoint_path(checkpoint_dir, model.num_timesteps))
-            print(f"\nInterrupted at gradient step {model.num_timesteps}; checkpoint saved to {path}", file=sys.stderr)
-        elif checkpoint_dir is not None:
-            print(f"\nInterrupted inside a chunk of gradient steps: no new checkpoint; the last one in {checkpoint_dir} "
-                  "is where a resume starts.", file=sys.stderr)  # fmt: skip
-        raise
-    finally:
-        steps = model.num_timesteps - start_step
-        model.offline_stats = {  # type: ignore[attr-defined]
+@dataclass
+class _Progress:
+    """Where a :func:`train_offline` call stands: its first step, the time spent in ``train()``."""
+
+    start_step: int
+    #: updates the weights have had (None: unknown, inside ``train()``)
+    updates: int | None
+    train_s: float = 0.0
+    t0: float = field(default_factory=time.perf_counter)
+
+    def record_time(self, model: OffPolicyAlgorithm) -> None:
+        _record_time(model, model.num_timesteps - self.start_step, self.train_s, time.perf_counter() - self.t0)
+
+    def stats(self, model: OffPolicyAlgorithm, eval_callback: OfflineEvalCallback | None) -> dict[str, Any]:
+        """``model.offline_stats``: measured gradient steps/s, the evaluations' best and last scores."""
+        steps = model.num_timesteps - self.start_step
+        return {
             "gradient_steps": steps,
-            "gradient_steps_per_s": steps / train_s if train_s > 0 else float("nan"),
-            "wall_s": time.perf_counter() - t0,
+            "gradient_steps_per_s": steps / self.train_s if self.train_s > 0 else float("nan"),
+            "wall_s": time.perf_counter() - self.t0,
             "best_normalized_score": None if eval_callback is None else _finite(eval_callback.best_normalized_score),
             "last_normalized_score": None if eval_callback is None else eval_callback.last_normalized_score,
             "last_mean_reward": None if eval_callback is None else _finite(eval_callback.last_mean_reward),
         }
-    chained_cb.on_training_end()
-    return model
+
+
+def _run_chunks(
+    model: OffPolicyAlgorithm, callback: BaseCallback, total_timesteps: int, chunk: int, log_interval: int,
+    progress: _Progress, final_evaluation: OfflineEvalCallback | None,
+) -> None:  # fmt: skip
+    """Chunks of gradient steps up to ``total_timesteps`` (or a callback's stop), Ctrl-C honoured between chunks."""
+    with DeferredInterrupt() as interrupt:
+        continue_training = True
+        while continue_training and model.num_timesteps < total_timesteps:
+            continue_training = _train_chunk(model, callback, total_timesteps, chunk, progress)
+            if log_interval > 0 and model.num_timesteps % log_interval == 0:
+                progress.record_time(model)
+                model.logger.dump(step=model.num_timesteps)
+            if interrupt.pending:
+                raise KeyboardInterrupt
+        if final_evaluation is not None:
+            final_evaluation.evaluate_now()
+
+
+def _train_chunk(
+    model: OffPolicyAlgorithm, callback: BaseCallback, total_timesteps: int, chunk: int, progress: _Progress
+) -> bool:
+    """One ``model.train()`` call up to the next chunk boundary, then one callback step per update.
+
+    :return: False when a callback stopped training.
+    """
+    # realign to chunk boundaries after a resume, so events land on their step labels
+    k = min(chunk - model.num_timesteps % chunk, total_timesteps - model.num_timesteps)
+    chunk_end = model.num_timesteps + k
+    model._update_current_progress_remaining(model.num_timesteps, total_timesteps)
+    progress.updates, tick = None, time.perf_counter()
+    model.train(gradient_steps=k, batch_size=model.batch_size)
+    progress.updates, progress.train_s = chunk_end, progress.train_s + time.perf_counter() - tick
+    continue_training = True
+    for _ in range(k):
+        model.num_timesteps += 1
+        if not callback.on_step():
+            continue_training = False
+            break
+    model.num_timesteps = chunk_end  # also when a callback stopped mid-chunk: k updates were made
+    return continue_training
+
+
+def _on_interrupt(model: OffPolicyAlgorithm, checkpoint_dir: str | Path | None, updates: int | None) -> None:
+    """Ctrl-C: a checkpoint when the weights have had exactly ``num_timesteps`` updates (between chunks)."""
+    if checkpoint_dir is not None and updates == model.num_timesteps:
+        save_interrupt_checkpoint(model, checkpoint_dir, "gradient step")
+    elif checkpoint_dir is not None:
+        print(f"\nInterrupted inside a chunk of gradient steps: no new checkpoint; the last one in {checkpoint_dir} "
+              "is where a resume starts.", file=sys.stderr)  # fmt: skip
 
 
 def _finite(x: float) -> float | None:
@@ -257,10 +324,25 @@ def resume_offline(
     if path is None:
         raise FileNotFoundError(f"No checkpoint ({CHECKPOINT_PREFIX}_<N>_steps.zip) in {checkpoint_dir} to resume from.")
     model = model_class.load(path, env=env, **(load_kwargs or {}))
+    return train_offline_until(model, data, total_gradient_steps, resumed=True, checkpoint_dir=checkpoint_dir,
+                               **train_kwargs)  # fmt: skip
+
+
+def train_offline_until(
+    model: OffPolicyAlgorithm,
+    data: OfflineData | ReplayBuffer,
+    total_gradient_steps: int,
+    resumed: bool = False,
+    **train_kwargs: Any,
+) -> OffPolicyAlgorithm:
+    """:func:`train_offline` up to ``total_gradient_steps`` in all: the one way a run starts or resumes.
+
+    :param resumed: ``model`` was loaded from a checkpoint of the run: its step count, evaluations
+        (``eval_log_path``) and checkpoints go on from there (:func:`resume_offline`, ``sb3-latent
+        train --resume``).
+    """
     remaining = max(0, total_gradient_steps - model.num_timesteps)
-    return train_offline(
-        model, data, remaining, checkpoint_dir=checkpoint_dir, reset_num_timesteps=False, **train_kwargs
-    )
+    return train_offline(model, data, remaining, reset_num_timesteps=not resumed, **train_kwargs)
 
 
 #: SB3's off-policy arguments as they are offline, for every algorithm here and every SB3 one trained
