@@ -10,7 +10,6 @@ Timesteps are env steps.
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -21,9 +20,13 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_latent.atomic import save_model
 from sb3_latent.bc import BC
-from sb3_latent.checkpoints import CHECKPOINT_PREFIX, AtomicCheckpointCallback, DeferredInterrupt, checkpoint_path
+from sb3_latent.checkpoints import (
+    CHECKPOINT_PREFIX,
+    AtomicCheckpointCallback,
+    DeferredInterrupt,
+    save_interrupt_checkpoint,
+)
 from sb3_latent.data import OfflineData
 from sb3_latent.data.spaces import scale_action
 from sb3_latent.evaluation import OfflineEvalCallback, vec_env
@@ -147,6 +150,39 @@ def finetune(
         raise FinetuneError(f"n_env_steps must be >= 0, got {n_env_steps}.")
     if resume and save_dir is None:
         raise FinetuneError("resume=True continues the run in save_dir: pass save_dir.")
+    model, settings = _online_model(model, env, eval_env, settings, seed)
+    # before the buffer: the wrappers get the policy's CVAE (a checkpoint's) and encode the dataset with it
+    online_cvae = OnlineCVAE(model, (env, eval_env), settings) if settings.cvae_update_freq else None
+    buffer = _online_buffer(model, env, data, settings, settings.buffer_size or max(n_env_steps, 1), seed)
+    start_step = int(model.num_timesteps) if resume else 0
+    freq, save = checkpoint_freq or eval_freq or 10_000, None if save_dir is None else Path(save_dir)
+    recorder = None if save is None else _recorder(save, freq, start_step, buffer, model, env, data,
+                                                   recorded_env_actions=online_cvae is not None)  # fmt: skip
+    cvae_callback = None if online_cvae is None else _cvae_callback(online_cvae, buffer, freq, save, resume, start_step)
+    interrupt = DeferredInterrupt()
+    eval_callback = None if eval_env is None else _eval_callback(
+        model, eval_env, data, buffer, n_eval_episodes, eval_freq, save, resume, start_step
+    )  # fmt: skip
+    own = _own_callbacks(recorder, interrupt, eval_callback, save, freq, keep_checkpoints, start_step)
+    start = OnlineStart(None if resume else eval_callback, 0 if resume else settings.critic_warmup_steps, resumed=resume)
+    chained = CallbackList([*([cvae_callback] if cvae_callback else []), start, *_callback_list(callback), *own])
+    with interrupt:
+        OffPolicyAlgorithm.learn(model, max(0, n_env_steps - start_step), callback=chained, log_interval=log_interval,
+                                 tb_log_name=tb_log_name, reset_num_timesteps=not resume, progress_bar=progress_bar)  # fmt: skip
+    if interrupt.pending:
+        if recorder is not None and save is not None:
+            _interrupt_checkpoint(model, recorder, cvae_callback, save)
+        raise KeyboardInterrupt
+    _finish(eval_callback, recorder, cvae_callback)
+    model.finetune_stats = _stats(model, settings, buffer, recorder, online_cvae)  # type: ignore[attr-defined]
+    return model
+
+
+def _online_model(
+    model: OffPolicyAlgorithm, env: gym.Env | VecEnv, eval_env: gym.Env | VecEnv | None, settings: FinetuneSettings,
+    seed: int | None,
+) -> tuple[OffPolicyAlgorithm, FinetuneSettings]:  # fmt: skip
+    """The model that learns online (a BC: a TD3 with its actor), its envs checked, and the settings resolved for it."""
     from_bc = isinstance(model, BC)
     if from_bc:
         model = bc_as_td3(model, env, seed=seed)
@@ -155,68 +191,96 @@ def finetune(
         if eval_env is env:
             raise FinetuneError("eval_env must be an env of its own: evaluating in the training env would cut its episodes.")
         _check_env(model, eval_env, "eval_env")
-    settings = settings.resolved(model, from_bc)
-    # before the buffer: the wrappers get the policy's CVAE (a checkpoint's) and encode the dataset with it
-    online_cvae = OnlineCVAE(model, (env, eval_env), settings) if settings.cvae_update_freq else None
-    capacity = settings.buffer_size or max(n_env_steps, 1)
+    return model, settings.resolved(model, from_bc)
+
+
+def _online_buffer(
+    model: OffPolicyAlgorithm, env: gym.Env | VecEnv, data: OfflineData | ReplayBuffer, settings: FinetuneSettings,
+    capacity: int, seed: int | None,
+) -> MixedReplayBuffer:  # fmt: skip
+    """The model set up for SB3's ``learn()``: its mixed buffer, online settings, seed and env."""
     buffer = mixed_buffer(model, env, data, capacity, settings.offline_fraction)
     configure(model, settings)
     model.replay_buffer = buffer
     if seed is not None:
         model.set_random_seed(seed)
     model.set_env(env if isinstance(env, VecEnv) else vec_env(env, seed))
-    start_step = int(model.num_timesteps) if resume else 0
+    return buffer
 
-    freq = checkpoint_freq or eval_freq or 10_000
-    recorder = None if save_dir is None else _recorder(Path(save_dir), freq, start_step, buffer, model, env, data,
-                                                       recorded_env_actions=online_cvae is not None)  # fmt: skip
-    cvae_callback = None
-    if online_cvae is not None:
-        online_cvae.buffer = buffer
-        if resume:  # the journal's latents were chosen for the CVAE of their time
-            online_cvae.reencode()
-        cvae_callback = CVAEUpdateCallback(online_cvae, freq, None if save_dir is None else Path(save_dir) / CVAE_FILE,
-                                           resumed=resume)  # fmt: skip
-        cvae_callback.n_calls = start_step
-    interrupt = DeferredInterrupt()
-    eval_callback = None
-    if eval_env is not None:
-        score_fn = data.normalized_score if isinstance(data, OfflineData) and data.has_ref_scores else buffer.score_fn
-        eval_callback = OfflineEvalCallback(
-            eval_env, score_fn=score_fn, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, verbose=model.verbose,
-            log_path=None if save_dir is None else str(save_dir), best_model_save_path=None if save_dir is None else str(save_dir),
-        )  # fmt: skip
-        if resume:
-            eval_callback.restore(start_step)
+
+def _cvae_callback(
+    online_cvae: OnlineCVAE, buffer: MixedReplayBuffer, freq: int, save: Path | None, resume: bool, start_step: int
+) -> CVAEUpdateCallback:
+    online_cvae.buffer = buffer
+    if resume:  # the journal's latents were chosen for the CVAE of their time
+        online_cvae.reencode()
+    callback = CVAEUpdateCallback(online_cvae, freq, None if save is None else save / CVAE_FILE, resumed=resume)
+    callback.n_calls = start_step
+    return callback
+
+
+def _eval_callback(
+    model: OffPolicyAlgorithm, eval_env: gym.Env | VecEnv, data: OfflineData | ReplayBuffer, buffer: MixedReplayBuffer,
+    n_eval_episodes: int, eval_freq: int, save: Path | None, resume: bool, start_step: int,
+) -> OfflineEvalCallback:  # fmt: skip
+    """The evaluation in ``eval_env``; a resumed run's keeps the evaluations logged up to ``start_step``."""
+    score_fn = data.normalized_score if isinstance(data, OfflineData) and data.has_ref_scores else buffer.score_fn
+    callback = OfflineEvalCallback(
+        eval_env, score_fn=score_fn, n_eval_episodes=n_eval_episodes, eval_freq=eval_freq, verbose=model.verbose,
+        log_path=None if save is None else str(save), best_model_save_path=None if save is None else str(save),
+    )  # fmt: skip
+    if resume:
+        callback.restore(start_step)
+    return callback
+
+
+def _own_callbacks(
+    recorder: OnlineRecorder | None, interrupt: DeferredInterrupt, eval_callback: OfflineEvalCallback | None,
+    save: Path | None, freq: int, keep_checkpoints: int | None, start_step: int,
+) -> list[BaseCallback]:  # fmt: skip
+    """Logging, the journal, Ctrl-C, the evaluation and the checkpoints, counting from ``start_step``."""
     own = [GradientStepLogger(), *([recorder] if recorder else []), StopOnInterrupt(interrupt),
            *([eval_callback] if eval_callback else [])]  # fmt: skip
-    if save_dir is not None:  # after the recorder: the transitions of a checkpoint's step are on disk before it
-        own.append(AtomicCheckpointCallback(freq, str(Path(save_dir) / CHECKPOINT_DIR), CHECKPOINT_PREFIX, keep=keep_checkpoints,
+    if save is not None:  # after the recorder: the transitions of a checkpoint's step are on disk before it
+        own.append(AtomicCheckpointCallback(freq, str(save / CHECKPOINT_DIR), CHECKPOINT_PREFIX, keep=keep_checkpoints,
                                             best_step=None if eval_callback is None else eval_callback.best_step))  # fmt: skip
     for cb in own:
         cb.n_calls = start_step
-    user = list(callback) if isinstance(callback, list) else ([callback] if callback else [])
-    start = OnlineStart(None if resume else eval_callback, 0 if resume else settings.critic_warmup_steps, resumed=resume)
-    chained = CallbackList([*([cvae_callback] if cvae_callback else []), start, *user, *own])
+    return own
 
-    with interrupt:
-        OffPolicyAlgorithm.learn(model, max(0, n_env_steps - start_step), callback=chained, log_interval=log_interval,
-                                 tb_log_name=tb_log_name, reset_num_timesteps=not resume, progress_bar=progress_bar)  # fmt: skip
-    if interrupt.pending:
-        if recorder is not None and save_dir is not None:
-            recorder.flush()
-            if cvae_callback is not None:
-                cvae_callback.save()
-            path = save_model(model, checkpoint_path(Path(save_dir) / CHECKPOINT_DIR, model.num_timesteps))
-            print(f"\nInterrupted at env step {model.num_timesteps}; checkpoint saved to {path}", file=sys.stderr)
-        raise KeyboardInterrupt
+
+def _callback_list(callback: BaseCallback | list[BaseCallback] | None) -> list[BaseCallback]:
+    return list(callback) if isinstance(callback, list) else ([callback] if callback else [])
+
+
+def _interrupt_checkpoint(
+    model: OffPolicyAlgorithm, recorder: OnlineRecorder, cvae_callback: CVAEUpdateCallback | None, save: Path
+) -> None:
+    """Ctrl-C: the journal and the CVAE on disk first, then the checkpoint they belong to."""
+    recorder.flush()
+    if cvae_callback is not None:
+        cvae_callback.save()
+    save_interrupt_checkpoint(model, save / CHECKPOINT_DIR, "env step")
+
+
+def _finish(
+    eval_callback: OfflineEvalCallback | None, recorder: OnlineRecorder | None, cvae_callback: CVAEUpdateCallback | None
+) -> None:
+    """The final evaluation, the journal's last transitions and the CVAE written."""
     if eval_callback is not None:
         eval_callback.evaluate_now()
     if recorder is not None:
         recorder.finish()
     if cvae_callback is not None:
         cvae_callback.save()
-    model.finetune_stats = {  # type: ignore[attr-defined]
+
+
+def _stats(
+    model: OffPolicyAlgorithm, settings: FinetuneSettings, buffer: MixedReplayBuffer, recorder: OnlineRecorder | None,
+    online_cvae: OnlineCVAE | None,
+) -> dict[str, Any]:  # fmt: skip
+    """``model.finetune_stats``: the online steps, gradient steps, settings, transitions and CVAE updates."""
+    return {
         "env_steps": int(model.num_timesteps),
         "gradient_steps": online_gradient_steps(model),
         "settings": vars(settings),
@@ -225,4 +289,3 @@ def finetune(
         "online_episodes": None if recorder is None or recorder.dataset is None else recorder.dataset.n_episodes,
         "cvae_updates": None if online_cvae is None else online_cvae.n_updates,
     }
-    return model
