@@ -118,9 +118,6 @@ def train_d3rlpy(
     only at the end) and after the last, ``eval_episodes`` episodes each, deterministic, in
     ``data.make_env()`` seeded ``seed + 10_000`` as our runs.
     """
-    import torch
-    from tqdm.auto import tqdm
-
     import sb3_latent
 
     start = time.perf_counter()
@@ -142,10 +139,7 @@ def train_d3rlpy(
             "eval_freq": eval_freq, "eval_episodes": eval_episodes, "device": device, "env_id": env_name,
             "hyperparams": {k: to_yaml_value(v) for k, v in (hyperparams or {}).items()},
             "package_version": sb3_latent.__version__}  # fmt: skip
-    write_yaml(run_dir / "args.yml", args)
-    write_yaml(run_dir / "config.yml", {"d3rlpy_config": PEERS[name].config_class, **settings.sources})
-    atomic_write_text(run_dir / "d3rlpy_config.json", settings.config.serialize())
-    print(f"Log path: {run_dir}")
+    _write_run_files(run_dir, args, name, settings)
 
     d3rlpy.seed(seed)
     mdp = to_mdp_dataset(data)
@@ -162,14 +156,47 @@ def train_d3rlpy(
         verbose=verbose,
     )
     callback.init_callback(peer)  # type: ignore[arg-type]
-
     # Cal-QL-like algorithms read returns-to-go from the batch's transitions: d3rlpy's own sampler for them
     sample = mdp.sample_transition_batch if model.need_returns_to_go else TransitionTable(mdp).sample
+    train_s = _fit(peer, callback, sample, settings, eval_freq, no_progress, algo)
+    callback.evaluate_now()  # the final model (nothing when the last step was evaluated)
+    with atomic_path(run_dir / FINAL_MODEL) as tmp:
+        model.save(str(tmp))
+    peer.logger.close()
+
+    summary = _summary(args, name, settings, run_dir, data, train_s, time.perf_counter() - start, d3rlpy.__version__)
+    atomic_write_text(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
+    if verbose and summary["final_return"] is not None:
+        normalized = summary["final_normalized_score"]
+        score = f", normalized score {normalized:.1f} (best {summary['best_normalized_score']:.1f})" if normalized is not None else ""
+        print(f"Finished {run_dir}: final return {summary['final_return']:.1f}{score}.")
+    return summary
+
+
+def _write_run_files(run_dir: Path, args: dict[str, Any], name: str, settings: PeerSettings) -> None:
+    """``args.yml``, ``config.yml`` (the settings and where each came from) and d3rlpy's own ``d3rlpy_config.json``."""
+    write_yaml(run_dir / "args.yml", args)
+    write_yaml(run_dir / "config.yml", {"d3rlpy_config": PEERS[name].config_class, **settings.sources})
+    atomic_write_text(run_dir / "d3rlpy_config.json", settings.config.serialize())
+    print(f"Log path: {run_dir}")
+
+
+def _fit(
+    peer: D3rlpyModel, callback: OfflineEvalCallback, sample: Any, settings: PeerSettings, eval_freq: int,
+    no_progress: bool, desc: str,
+) -> float:  # fmt: skip
+    """d3rlpy's update on ``sample(batch_size)`` batches for every step, logged and evaluated as our runs are.
+
+    :return: the seconds spent in d3rlpy's update.
+    """
+    from tqdm.auto import tqdm
+
+    model = peer.algo
     log_interval = eval_freq if 0 < eval_freq < 1000 else 1000
     batch_size = settings.config.batch_size
     losses: dict[str, list[float]] = defaultdict(list)
     train_s = 0.0
-    with tqdm(total=settings.total_steps, disable=no_progress, desc=algo) as bar:
+    with tqdm(total=settings.total_steps, disable=no_progress, desc=desc) as bar:
         for step in range(1, settings.total_steps + 1):
             t0 = time.perf_counter()
             for key, value in model.update(sample(batch_size)).items():
@@ -191,17 +218,24 @@ def train_d3rlpy(
     peer.num_timesteps = settings.n_timesteps
     if losses:
         _record_losses(peer.logger, losses)
-    callback.evaluate_now()  # the final model (nothing when the last step was evaluated)
-    with atomic_path(run_dir / FINAL_MODEL) as tmp:
-        model.save(str(tmp))
-    peer.logger.close()
+    return train_s
+
+
+def _summary(
+    args: dict[str, Any], name: str, settings: PeerSettings, run_dir: Path, data: Any, train_s: float, wall_s: float,
+    d3rlpy_version: str,
+) -> dict[str, Any]:  # fmt: skip
+    """``summary.json``: our runs' keys, from ``evaluations.npz``, plus the peer's library, algorithm and settings."""
+    import torch
+
+    import sb3_latent
 
     timesteps, results, normalized, successes = _evaluations(run_dir)
-    summary = {
-        "algo": algo,
-        "dataset": dataset,
-        "env": env_name,
-        "seed": seed,
+    return {
+        "algo": args["algo"],
+        "dataset": args["dataset"],
+        "env": args["env_id"],
+        "seed": args["seed"],
         "n_timesteps": settings.n_timesteps,
         "final_normalized_score": normalized[-1] if normalized else None,
         "best_normalized_score": max(normalized) if normalized else None,
@@ -214,27 +248,22 @@ def train_d3rlpy(
         "gradient_steps_per_s": settings.total_steps / train_s if train_s > 0 else None,
         "gradient_steps": settings.total_steps,
         "warmup_steps": settings.warmup_steps,
-        "batch_size": batch_size,
-        "wall_s": time.perf_counter() - start,
+        "batch_size": settings.config.batch_size,
+        "wall_s": wall_s,
         "package_version": sb3_latent.__version__,
-        "n_eval_episodes": eval_episodes,
+        "n_eval_episodes": args["eval_episodes"],
         "eval_timesteps": timesteps,
         "resumed_from": None,
-        "device": _device(device),
+        "device": _device(args["device"]),
         "torch_threads": torch.get_num_threads(),
         "peak_memory_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "run_dir": str(run_dir),
         "final_model": FINAL_MODEL,
         "peer": {"library": "d3rlpy", "algo": PEERS[name].config_class.removesuffix("Config"),
                  "settings": settings.sources},  # fmt: skip
-        "versions": {"d3rlpy": d3rlpy.__version__, "torch": torch.__version__, "python": platform.python_version()},
+        "versions": {"d3rlpy": d3rlpy_version, "torch": torch.__version__, "python": platform.python_version()},
         "dataset_sha256": dataset_sha256(data),
     }
-    atomic_write_text(run_dir / SUMMARY_FILE, json.dumps(summary, indent=2))
-    if verbose and results:
-        score = f", normalized score {normalized[-1]:.1f} (best {max(normalized):.1f})" if normalized else ""
-        print(f"Finished {run_dir}: final return {results[-1]:.1f}{score}.")
-    return summary
 
 
 def _evaluations(run_dir: Path) -> tuple[list[int], list[float], list[float], list[float]]:
