@@ -248,24 +248,7 @@ def collect(
     """
     from sb3_latent.registration import resolve_env_id
 
-    if not policies:
-        raise CollectError("collect needs at least one behaviour policy (e.g. BehaviourPolicy.random(10_000)).")
-    if ref_max_score is not None and ref_policy is not None:
-        raise CollectError("Give ref_max_score or ref_policy, not both.")
-    check_dataset_id(dataset_id)
-    expert = None
-    try:
-        for policy in policies:
-            policy.check()
-        if ref_policy is not None:
-            import torch
-
-            with torch.random.fork_rng(devices=[]):  # loaded before recording, the recording's RNG as before
-                model = load_sb3_model(ref_policy)
-            expert = lambda obs: model.predict(obs, deterministic=True)[0]  # noqa: E731
-    except ValueError as exc:
-        raise CollectError(str(exc)) from None
-
+    expert = _checked_policies(dataset_id, policies, ref_max_score, ref_policy)
     record_id = resolve_env_id(env_id, gym_packages)  # without a module prefix: what Minari records
     env = gym.make(record_id, **(env_kwargs or {}))
     if not isinstance(env.action_space, spaces.Box):
@@ -281,40 +264,80 @@ def collect(
         "expert_policy": expert,
         "num_episodes_average_score": ref_episodes,
     }
-    try:
-        static_metadata = dataset_metadata(dataset_id, record_spec, record_spec, measure_ref_scores=False, **metadata)
-    except ValueError as exc:  # gymnasium: a spec with a callable entry point cannot be saved as JSON
-        raise CollectError(
-            f"{env_id}: Minari cannot save its env spec ({exc}); register the env with a string entry point, "
-            "gym.register(id, entry_point='my_module:MyEnv')."
-        ) from None
     writer = DatasetWriter(
         dataset_id,
         record_spec,
         env.observation_space,
         env.action_space,
-        static_metadata,
+        _static_metadata(env_id, dataset_id, record_spec, metadata),
         overwrite=overwrite,
         flush_steps=flush_steps,
     )
-    env.action_space.seed(seed)
-    rng = np.random.default_rng(seed)
     total = sum(p.n_steps for p in policies)
     try:
-        with tqdm(total=total, desc=f"collect {dataset_id}", disable=not progress_bar) as bar:
-            for policy in policies:
-                act = policy.make(env, rng)
-                for episode in iter_episodes(env, act, policy.n_steps, seed, first_id=writer.n_episodes, progress=bar):
-                    writer.add(episode)
+        _record(env, writer, policies, seed, total, progress_bar)
         full = dataset_metadata(dataset_id, record_spec, record_spec, **metadata)  # measures ref scores if asked
     except BaseException as exc:
-        # reference scores given as numbers are kept; measuring them is not attempted after a crash
-        explicit = ref_policy is None and ref_min_score is not None and ref_max_score is not None
-        refs = dataset_metadata(dataset_id, record_spec, record_spec, **metadata) if explicit else {}
-        wanted = ref_policy is not None or ref_max_score is not None
-        _keep_finished(writer, exc, total, {k: refs[k] for k in REF_SCORE_KEYS if k in refs}, wanted and not explicit)
+        _keep_after_crash(writer, exc, total, record_spec, metadata)
         raise
     return writer.commit({k: full[k] for k in REF_SCORE_KEYS if k in full})
+
+
+def _checked_policies(
+    dataset_id: str, policies: Sequence[BehaviourPolicy], ref_max_score: float | None, ref_policy: str | None
+) -> ActFn | None:
+    """Check the dataset id and every policy before the first step; returns the reference policy's act function."""
+    if not policies:
+        raise CollectError("collect needs at least one behaviour policy (e.g. BehaviourPolicy.random(10_000)).")
+    if ref_max_score is not None and ref_policy is not None:
+        raise CollectError("Give ref_max_score or ref_policy, not both.")
+    check_dataset_id(dataset_id)
+    try:
+        for policy in policies:
+            policy.check()
+        if ref_policy is None:
+            return None
+        import torch
+
+        with torch.random.fork_rng(devices=[]):  # loaded before recording, the recording's RNG as before
+            model = load_sb3_model(ref_policy)
+    except ValueError as exc:
+        raise CollectError(str(exc)) from None
+    return lambda obs: model.predict(obs, deterministic=True)[0]
+
+
+def _static_metadata(env_id: str, dataset_id: str, record_spec: Any, metadata: dict[str, Any]) -> dict[str, Any]:
+    """The dataset's metadata without the reference scores (measured, when asked, after recording)."""
+    try:
+        return dataset_metadata(dataset_id, record_spec, record_spec, measure_ref_scores=False, **metadata)
+    except ValueError as exc:  # gymnasium: a spec with a callable entry point cannot be saved as JSON
+        raise CollectError(
+            f"{env_id}: Minari cannot save its env spec ({exc}); register the env with a string entry point, "
+            "gym.register(id, entry_point='my_module:MyEnv')."
+        ) from None
+
+
+def _record(
+    env: gym.Env, writer: DatasetWriter, policies: Sequence[BehaviourPolicy], seed: int, total: int, progress_bar: bool
+) -> None:
+    """Every policy's steps in turn, episode ids and reset seeds going on from one policy to the next."""
+    env.action_space.seed(seed)
+    rng = np.random.default_rng(seed)
+    with tqdm(total=total, desc=f"collect {writer.dataset_id}", disable=not progress_bar) as bar:
+        for policy in policies:
+            act = policy.make(env, rng)
+            for episode in iter_episodes(env, act, policy.n_steps, seed, first_id=writer.n_episodes, progress=bar):
+                writer.add(episode)
+
+
+def _keep_after_crash(
+    writer: DatasetWriter, exc: BaseException, total: int, record_spec: Any, metadata: dict[str, Any]
+) -> None:
+    """Reference scores given as numbers are kept; measuring them is not attempted after a crash."""
+    explicit = metadata["expert_policy"] is None and metadata["ref_min_score"] is not None and metadata["ref_max_score"] is not None
+    refs = dataset_metadata(writer.dataset_id, record_spec, record_spec, **metadata) if explicit else {}
+    wanted = metadata["expert_policy"] is not None or metadata["ref_max_score"] is not None
+    _keep_finished(writer, exc, total, {k: refs[k] for k in REF_SCORE_KEYS if k in refs}, wanted and not explicit)
 
 
 def _keep_finished(
