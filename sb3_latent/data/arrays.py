@@ -77,51 +77,11 @@ def from_arrays(
     given = {"observations": observations, "actions": actions, "rewards": rewards,
              "terminations": terminations, "truncations": truncations,
              "next_observations": next_observations, "episode_ids": episode_ids}
-    arr = {k: _as_array(name, k, v) for k, v in given.items() if v is not None}
-    lengths = {k: (a.shape[0] if a.ndim else 0) for k, a in arr.items()}
-    if len(set(lengths.values())) > 1:
-        raise DatasetError(
-            f"{name}: arrays of different lengths ({', '.join(f'{k} {n}' for k, n in lengths.items())}); "
-            "every array needs one row per step."
-        )
-    n = lengths["rewards"]
-    _check_ref_scores(name, ref_min_score, ref_max_score)
-    if n == 0:
-        raise DatasetError(f"{name} holds no steps: give at least one logged step.")
-    for key in ("observations", "actions", "rewards", "next_observations"):
-        if key in arr:
-            arr[key] = _numeric(name, key, arr[key], vector=key != "rewards")
-    if "next_observations" in arr and arr["next_observations"].shape != arr["observations"].shape:
-        raise DatasetError(
-            f"{name}: next_observations have shape {arr['next_observations'].shape}, observations "
-            f"{arr['observations'].shape}; they must be the same."
-        )
-    check_finite(name, {k: arr[k] for k in ("observations", "actions", "rewards", "next_observations") if k in arr}, "row")
+    arr = _checked_arrays(name, given, ref_min_score, ref_max_score)
     term, trunc = _flags(name, "terminations", arr["terminations"]), _flags(name, "truncations", arr["truncations"])
     ends = _episode_ends(name, term, trunc, arr.get("episode_ids"), truncate_last_episode)
     obs = arr["observations"]
-    open_end = ends & ~term  # episodes cut short: no next observation after their last step
-    keep = np.ones(n, dtype=bool)
-    trunc = trunc | open_end
-    if "next_observations" in arr:
-        next_obs = arr["next_observations"]
-    else:
-        next_obs = np.concatenate([obs[1:], obs[-1:]])
-        next_obs[ends] = obs[ends]
-        keep = ~open_end
-        before = np.flatnonzero(open_end) - 1
-        before = before[(before >= 0) & ~ends[np.maximum(before, 0)]]
-        trunc[before] = True  # the new last step of a shortened episode: cut there, it bootstraps
-        if open_end.any():
-            warnings.warn(
-                f"{name}: dropped the last step of each of {int(open_end.sum())} truncated episode(s) (no next "
-                "observation is logged after it), as d3rlpy and D4RL do; pass next_observations to keep them.",
-                UserWarning,
-                stacklevel=2,
-            )
-    if not keep.any():
-        raise DatasetError(f"{name}: every episode is one truncated step, so no step has a next observation; "
-                           "pass next_observations.")
+    next_obs, keep, trunc = _next_observations(name, obs, arr.get("next_observations"), ends, term, trunc)
     episode = np.concatenate([[0], np.cumsum(ends)[:-1]])[keep]
     episode_lengths = np.bincount(episode)
     # bounds of every row: a dropped step's observation is still the next observation of the one before
@@ -141,6 +101,60 @@ def from_arrays(
         ref_max_score=None if ref_max_score is None else float(ref_max_score),
         raw_observation_space=obs_space,
     )
+
+
+def _checked_arrays(
+    name: str, given: dict[str, ArrayLike | None], ref_min_score: float | None, ref_max_score: float | None
+) -> dict[str, np.ndarray]:
+    """The given arrays as numpy arrays: one row per step each, real numbers (float32), finite, matching shapes."""
+    arr = {k: _as_array(name, k, v) for k, v in given.items() if v is not None}
+    lengths = {k: (a.shape[0] if a.ndim else 0) for k, a in arr.items()}
+    if len(set(lengths.values())) > 1:
+        raise DatasetError(
+            f"{name}: arrays of different lengths ({', '.join(f'{k} {n}' for k, n in lengths.items())}); "
+            "every array needs one row per step."
+        )
+    _check_ref_scores(name, ref_min_score, ref_max_score)
+    if lengths["rewards"] == 0:
+        raise DatasetError(f"{name} holds no steps: give at least one logged step.")
+    for key in ("observations", "actions", "rewards", "next_observations"):
+        if key in arr:
+            arr[key] = _numeric(name, key, arr[key], vector=key != "rewards")
+    if "next_observations" in arr and arr["next_observations"].shape != arr["observations"].shape:
+        raise DatasetError(
+            f"{name}: next_observations have shape {arr['next_observations'].shape}, observations "
+            f"{arr['observations'].shape}; they must be the same."
+        )
+    check_finite(name, {k: arr[k] for k in ("observations", "actions", "rewards", "next_observations") if k in arr}, "row")
+    return arr
+
+
+def _next_observations(
+    name: str, obs: np.ndarray, next_obs: np.ndarray | None, ends: np.ndarray, term: np.ndarray, trunc: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(next observations, steps kept, truncation flags)``, as the module docstring says."""
+    open_end = ends & ~term  # episodes cut short: no next observation after their last step
+    keep = np.ones(len(obs), dtype=bool)
+    trunc = trunc | open_end
+    if next_obs is not None:
+        return next_obs, keep, trunc
+    next_obs = np.concatenate([obs[1:], obs[-1:]])
+    next_obs[ends] = obs[ends]
+    keep = ~open_end
+    before = np.flatnonzero(open_end) - 1
+    before = before[(before >= 0) & ~ends[np.maximum(before, 0)]]
+    trunc[before] = True  # the new last step of a shortened episode: cut there, it bootstraps
+    if open_end.any():
+        warnings.warn(
+            f"{name}: dropped the last step of each of {int(open_end.sum())} truncated episode(s) (no next "
+            "observation is logged after it), as d3rlpy and D4RL do; pass next_observations to keep them.",
+            UserWarning,
+            stacklevel=3,  # the caller of from_arrays
+        )
+    if not keep.any():
+        raise DatasetError(f"{name}: every episode is one truncated step, so no step has a next observation; "
+                           "pass next_observations.")
+    return next_obs, keep, trunc
 
 
 def _as_array(name: str, key: str, value: ArrayLike) -> np.ndarray:
