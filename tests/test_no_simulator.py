@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -105,3 +106,19 @@ def test_checkpoints_of_a_run_without_an_env_are_judged_by_ope(plant_id, tmp_pat
     assert main(["analyze", "ope", str(run), "--checkpoints", "--fqe-steps", "10", "--out", str(tmp_path / "ope")]) == 0
     table = (tmp_path / "ope" / "ope.md").read_text()
     assert table.count("| checkpoint |") == len(kept) and "| final |" in table
+
+
+def test_train_leaves_its_args_as_given_and_records_the_settings_it_used(plant_id, tmp_path):
+    from dataclasses import replace
+
+    from sb3_latent.zoo.runs import read_yaml
+    from sb3_latent.zoo.training import TrainArgs, train
+
+    args = TrainArgs(algo="bc", dataset=plant_id, n_timesteps=20, eval_freq=10, log_folder=str(tmp_path),
+                     ope_fqe_steps=10, hyperparams={"batch_size": 16}, no_progress=True, verbose=0)  # fmt: skip
+    given = replace(args)
+    summary = train(args)
+    assert args == given  # the dataset records no env: the run goes --no-env with OPE, a copy of args says so
+    saved = read_yaml(Path(summary["run_dir"]) / "args.yml")
+    assert (saved["no_env"], saved["ope"], saved["select_by"]) == (True, True, "ope")
+    assert summary["evaluation"] == "ope" and summary["select_by"] == "ope"
