@@ -36,6 +36,7 @@ from sb3_latent.checkpoints import (
     latest_checkpoint,
 )
 from sb3_latent.data import DatasetError, OfflineData
+from sb3_latent.data.spaces import boxes_match
 from sb3_latent.evaluation import OfflineEvalCallback, find_callbacks
 
 
@@ -47,7 +48,7 @@ def _next_base(cls: type) -> type:
 
 def _spaces_match(a: spaces.Space, b: spaces.Space) -> bool:
     if isinstance(a, spaces.Box) and isinstance(b, spaces.Box):
-        return a.shape == b.shape and np.allclose(a.low, b.low) and np.allclose(a.high, b.high)
+        return boxes_match(a, b)
     return spaces.flatdim(a) == spaces.flatdim(b)
 
 

@@ -22,7 +22,14 @@ from gymnasium import spaces
 from sb3_latent.data.errors import DatasetError
 from sb3_latent.data.no_env import NO_ENV_HINT, SpacesOnlyEnv
 from sb3_latent.data.scores import normalized_score
-from sb3_latent.data.spaces import flat_observation_space, flatten_batch, flatten_env, scale_action
+from sb3_latent.data.spaces import (
+    bounded_box_problem,
+    boxes_match,
+    flat_observation_space,
+    flatten_batch,
+    flatten_env,
+    scale_action,
+)
 
 if TYPE_CHECKING:  # pragma: no cover
     import minari
@@ -324,12 +331,13 @@ def check_finite(name: str, arrays: dict[str, np.ndarray], unit: str = "transiti
 
 def check_action_space(action_space: spaces.Space, dataset_id: str | None = None) -> None:
     """Raise :class:`DatasetError` unless ``action_space`` is a Box with finite bounds."""
-    if not isinstance(action_space, spaces.Box):
+    problem = bounded_box_problem(action_space)
+    if problem == "not a Box":
         raise DatasetError(
             f"{dataset_id or 'The dataset'} has action space {action_space}; PLAS and DQS need continuous "
             "Box actions. Discrete-action datasets need a discrete-action offline method instead."
         )
-    if not (np.all(np.isfinite(action_space.low)) and np.all(np.isfinite(action_space.high))):
+    if problem is not None:
         raise DatasetError(
             f"{dataset_id or 'The dataset'} has an unbounded action space {action_space}; SB3 scales actions "
             "to [-1, 1] and needs finite bounds. Declare the bounds the behaviour policy used."
@@ -357,9 +365,7 @@ def _check_spaces(
         )
     if not isinstance(action_space, spaces.Box):
         msgs.append(f"actions: the {what} has {action_space}, sb3-latent needs a Box")
-    elif action_space.shape != data_action_space.shape or not (
-        np.allclose(action_space.low, data_action_space.low) and np.allclose(action_space.high, data_action_space.high)
-    ):
+    elif not boxes_match(action_space, data_action_space):
         msgs.append(f"actions: the {what} has {action_space}, the dataset {data_action_space}")
     if msgs:
         raise DatasetError(

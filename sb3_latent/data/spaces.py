@@ -1,9 +1,11 @@
-"""Observation flattening and action (un)scaling, the one home of both.
+"""Observation flattening, action (un)scaling and the action-space checks, the one home of each.
 
 Flattening is identical to ``gymnasium.spaces.flatten`` (and so to
 ``gymnasium.wrappers.FlattenObservation``): Dict and Tuple sub-spaces are concatenated in the
 space's own key order, Discrete and MultiDiscrete become one-hot vectors, Box and MultiBinary
-are raveled. Scaling maps a bounded Box to [-1, 1] as SB3's ``policy.scale_action`` does.
+are raveled. Scaling maps a bounded Box to [-1, 1] as SB3's ``policy.scale_action`` does, so the
+checks are :func:`bounded_box_problem` (can it be scaled?) and :func:`boxes_match` (the same Box?);
+callers raise their own error type with their own advice.
 """
 
 from __future__ import annotations
@@ -15,6 +17,25 @@ import numpy as np
 from gymnasium import spaces
 
 from sb3_latent.data.errors import DatasetError
+
+
+def bounded_box_problem(space: spaces.Space) -> str | None:
+    """Why actions of ``space`` cannot be scaled to [-1, 1]: ``"not a Box"``, ``"unbounded"``, or None when they can."""
+    if not isinstance(space, spaces.Box):
+        return "not a Box"
+    if not (np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))):
+        return "unbounded"
+    return None
+
+
+def boxes_match(a: spaces.Space, b: spaces.Space) -> bool:
+    """Whether ``a`` and ``b`` are Boxes of one shape with the same bounds (up to ``np.allclose``)."""
+    return (
+        isinstance(a, spaces.Box)
+        and isinstance(b, spaces.Box)
+        and a.shape == b.shape
+        and bool(np.allclose(a.low, b.low) and np.allclose(a.high, b.high))
+    )
 
 
 def needs_flattening(space: spaces.Space) -> bool:

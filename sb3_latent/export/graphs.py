@@ -22,6 +22,7 @@ from stable_baselines3.common.policies import BasePolicy
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_latent.data.spaces import bounded_box_problem
 from sb3_latent.dqs.policies import DiffusionPolicy, TwinCritic
 from sb3_latent.models.diffusion import ddpm_posterior
 from sb3_latent.plas.decoding import LatentActionDecoder
@@ -46,9 +47,9 @@ class Unscale(nn.Module):
 
     def __init__(self, space: spaces.Box):
         super().__init__()
-        low, high = np.asarray(space.low, dtype=np.float32), np.asarray(space.high, dtype=np.float32)
-        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        if bounded_box_problem(space) is not None:
             raise ExportError(f"the action space {space} is unbounded: there is no [-1, 1] scaling to undo")
+        low, high = np.asarray(space.low, dtype=np.float32), np.asarray(space.high, dtype=np.float32)
         self.register_buffer("low", th.as_tensor(low))
         self.register_buffer("high", th.as_tensor(high))
         self.register_buffer("span", th.as_tensor(high - low))
