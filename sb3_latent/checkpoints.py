@@ -30,6 +30,8 @@ from stable_baselines3.common.callbacks import CheckpointCallback
 
 from sb3_latent.atomic import remove_stale_temp_files, save_model
 
+#: the folder of a run's checkpoints (``train`` and ``finetune`` runs alike)
+CHECKPOINT_DIR = "checkpoints"
 CHECKPOINT_PREFIX = "rl_model"
 _PATTERN = re.compile(rf"{CHECKPOINT_PREFIX}_(\d+)_steps\.zip$")
 #: files every SB3 model zip holds

@@ -23,7 +23,13 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_latent.atomic import save_model
 from sb3_latent.bc import BC
-from sb3_latent.checkpoints import CHECKPOINT_PREFIX, AtomicCheckpointCallback, DeferredInterrupt, checkpoint_path
+from sb3_latent.checkpoints import (
+    CHECKPOINT_DIR,
+    CHECKPOINT_PREFIX,
+    AtomicCheckpointCallback,
+    DeferredInterrupt,
+    checkpoint_path,
+)
 from sb3_latent.data import OfflineData
 from sb3_latent.data.spaces import scale_action
 from sb3_latent.evaluation import OfflineEvalCallback, vec_env
@@ -37,8 +43,6 @@ from sb3_latent.finetune.settings import FinetuneError, FinetuneSettings, config
 from sb3_latent.offline import check_model_matches
 from sb3_latent.plas.agent import CVAE_FILE
 from sb3_latent.plas.wrapper import find_latent_wrapper
-
-CHECKPOINT_DIR = "checkpoints"
 
 
 def mixed_buffer(

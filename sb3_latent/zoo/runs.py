@@ -25,7 +25,7 @@ import yaml
 from stable_baselines3.common.logger import CSVOutputFormat, HumanOutputFormat, Logger, make_output_format
 
 from sb3_latent.atomic import atomic_write_text
-from sb3_latent.checkpoints import checkpoint_path, checkpoints
+from sb3_latent.checkpoints import CHECKPOINT_DIR, checkpoint_path, checkpoints
 from sb3_latent.data import dataset_env, dataset_score_fn, dataset_spaces_env
 from sb3_latent.offline import latest_checkpoint
 from sb3_latent.zoo.config import ConfigError, parse_value
@@ -35,7 +35,6 @@ SUMMARY_FILE = "summary.json"
 EVALUATIONS = "evaluations.npz"
 FINAL_MODEL = "final_model.zip"
 BEST_MODEL = "best_model.zip"
-CHECKPOINT_DIR = "checkpoints"
 CVAE_CACHE_DIR = "cvae_cache"
 #: ``sb3-latent finetune`` writes its runs of ALGO to ``LOG_DIR/finetune-ALGO/``
 FINETUNE_PREFIX = "finetune-"
