@@ -1,8 +1,9 @@
 """A model's own critic as OPE and the analyses read it: Q(s, a) of every algorithm, in the units it learned.
 
-:func:`critic_values` knows every algorithm's critic (SB3's ``ContinuousCritic``, PLAS's, which takes
-latents and decodes them inside, DQS's ``TwinCritic`` on z-scored observations); :func:`reward_units`
-is the change of reward units inside the update; :func:`require_critic` refuses a model without one.
+:func:`critic_values` knows every algorithm's critic (SB3's ``ContinuousCritic``, which TD3, TD3+BC and
+IQL train, PLAS's, which takes latents and decodes them inside, DQS's ``TwinCritic`` on z-scored
+observations); :func:`reward_units` is the change of reward units inside the update;
+:func:`require_critic` refuses a model without one.
 """
 
 from __future__ import annotations
@@ -12,6 +13,9 @@ from typing import Any
 import numpy as np
 
 from sb3_latent.errors import ConfigError
+
+#: the registry's algorithms with twin critics trained offline (BC has none, Diffusion-BC trains none)
+CRITIC_ALGOS = ("td3", "td3bc", "iql", "plas", "plas_p", "dqs", "diffusion_ql")
 
 
 class NoCriticError(ConfigError):
@@ -24,12 +28,12 @@ def require_critic(model: Any, algo: str = "") -> Any:
     if getattr(model, "critic", None) is None:
         raise NoCriticError(
             f"{name} has no critic (behaviour cloning): the Q-estimation error needs an algorithm with twin "
-            "critics (td3, plas, plas_p, dqs, diffusion_ql)."
+            f"critics ({', '.join(CRITIC_ALGOS)})."
         )
     if getattr(model, "train_critic", True) is False:
         raise NoCriticError(
             f"{name} trained no critic (q_guidance='none' with n_action_candidates=1: Diffusion-BC), so there "
-            "is no Q to compare; the Q-estimation error needs td3, plas, plas_p, dqs or diffusion_ql."
+            f"is no Q to compare; the Q-estimation error needs {', '.join(CRITIC_ALGOS[:-1])} or {CRITIC_ALGOS[-1]}."
         )
     return model
 
