@@ -15,7 +15,7 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_latent.data import OfflineData
 from sb3_latent.models.cvae import ConditionalVAE
-from sb3_latent.plas import LatentActionWrapper
+from sb3_latent.plas import LatentActionWrapper, latent_env
 from sb3_latent.plas.buffers import LatentReplayBuffer
 
 RECORDING_ID = "sb3_latent_test/Recording-v0"
@@ -153,18 +153,22 @@ def test_rejects_mismatched_envs(cvae_path):
 
 
 def test_dict_observations(tmp_path):
-    # DictPoint (tests/envs.py): Dict observations that flatten to 9 dims, 2-D actions in [-1, 1]
+    # DictPoint (tests/envs.py): Dict observations that flatten to 9 dims, 2-D actions in [-1, 1].
+    # The wrapper keeps the observation space, so it takes flat ones only; latent_env flattens first.
     inner = gym.make("sb3_latent_test/DictPoint-v0")
     flat_space = spaces.flatten_space(inner.observation_space)
     path = tmp_path / "cvae.safetensors"
     ConditionalVAE(flat_space.shape[0], 2, hidden_sizes=(16,)).save(path)
 
-    env = LatentActionWrapper(inner, path)
+    with pytest.raises(ValueError, match="FlattenObservation"):
+        LatentActionWrapper(inner, path)
+    env = latent_env(gym.make("sb3_latent_test/DictPoint-v0"), path)
     assert env.observation_space == flat_space
     reference = gym.wrappers.FlattenObservation(gym.make("sb3_latent_test/DictPoint-v0"))
     already_flat = LatentActionWrapper(
         gym.wrappers.FlattenObservation(gym.make("sb3_latent_test/DictPoint-v0")), path
     )
+    assert already_flat.observation_space == flat_space
     obs, _ = env.reset(seed=0)
     ref_obs, _ = reference.reset(seed=0)
     flat_obs, _ = already_flat.reset(seed=0)
@@ -175,7 +179,7 @@ def test_dict_observations(tmp_path):
         obs, *_ = env.step(z)
         flat_obs, *_ = already_flat.step(z)
         np.testing.assert_array_equal(obs, flat_obs)
-    sb3_check_env(LatentActionWrapper(gym.make("sb3_latent_test/DictPoint-v0"), path), warn=False)
+    sb3_check_env(latent_env(gym.make("sb3_latent_test/DictPoint-v0"), path), warn=False)
 
 
 @pytest.mark.filterwarnings("ignore:.*render_mode")

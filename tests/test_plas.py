@@ -19,7 +19,15 @@ from sb3_latent.bc import BC
 from sb3_latent.data import OfflineData
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.offline import train_offline
-from sb3_latent.plas import PLAS, LatentActionWrapper, LatentTD3Policy, load_plas_agent, save_plas_agent
+from sb3_latent.plas import (
+    PLAS,
+    LatentActionWrapper,
+    LatentTD3Policy,
+    latent_env,
+    load_plas_agent,
+    save_env_agent,
+    save_plas_agent,
+)
 from sb3_latent.plas.cvae_training import train_cvae
 from sb3_latent.plas.policies import DecodingCritic, lr_scaled
 
@@ -352,10 +360,13 @@ def test_agent_with_dict_observations(tmp_path):
     inner = gym.make("sb3_latent_test/DictPoint-v0")
     obs_dim = spaces.flatdim(inner.observation_space)
     ConditionalVAE(obs_dim, 2, hidden_sizes=(16,)).save(tmp_path / "cvae.safetensors")
-    env = LatentActionWrapper(inner, tmp_path / "cvae.safetensors")
+    env = latent_env(inner, tmp_path / "cvae.safetensors")  # FlattenObservation under the wrapper
     model = TD3(LatentTD3Policy, env, policy_kwargs=env.policy_kwargs(**SMALL), seed=0)
     save_plas_agent(tmp_path / "agent", model, env.cvae, inner.action_space, inner.observation_space)
     agent = load_plas_agent(tmp_path / "agent")
+    # saved from the env, the agent takes the raw Dict observations under the FlattenObservation too
+    save_env_agent(tmp_path / "from_env", model, env)
+    assert load_plas_agent(tmp_path / "from_env").observation_space == inner.observation_space
 
     raw_env = gym.make("sb3_latent_test/DictPoint-v0")
     raw_obs, _ = raw_env.reset(seed=5)

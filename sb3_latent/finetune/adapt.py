@@ -7,7 +7,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch as th
 from gymnasium import spaces
 from stable_baselines3 import TD3
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -22,10 +21,8 @@ def scaled_decoder(wrapper: LatentActionWrapper) -> Callable[[np.ndarray, np.nda
     """``(obs, latent in [-1, 1]) -> the env action in [-1, 1]`` it decodes to, as ``wrapper.step`` decodes it."""
 
     def decode(obs: np.ndarray, scaled_latents: np.ndarray) -> np.ndarray:
-        s = th.as_tensor(np.asarray(obs, dtype=np.float32), device=wrapper.device).reshape(len(scaled_latents), -1)
-        z = th.as_tensor(np.asarray(scaled_latents, dtype=np.float32), device=wrapper.device)
-        with th.inference_mode():
-            return wrapper.decoder.from_scaled(s, z.clamp(-1.0, 1.0)).cpu().numpy()
+        z = np.clip(np.asarray(scaled_latents, dtype=np.float32), -1.0, 1.0)
+        return wrapper.decoder.decode_batch(obs, z, scaled=True)
 
     return decode
 

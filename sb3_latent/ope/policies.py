@@ -15,6 +15,7 @@ import numpy as np
 
 from sb3_latent.data import OfflineData
 from sb3_latent.data.spaces import unscale_action
+from sb3_latent.plas.buffers import LatentReplayBuffer
 from sb3_latent.plas.wrapper import find_latent_wrapper
 
 #: observations (B, obs_dim) float32, flat as the dataset stores them -> env actions (B, act_dim)
@@ -79,18 +80,8 @@ class ModelPolicy:
         actions = self.model_actions(observations) if model_actions is None else model_actions
         if self.wrapper is None:
             return np.asarray(actions, dtype=np.float32)
-        import torch as th
-
-        decoder = self.wrapper.decoder
-        device = next(decoder.cvae.parameters()).device
-        obs = np.asarray(observations, dtype=np.float32).reshape(len(observations), -1)
-        out = []
-        with th.inference_mode():
-            for i in range(0, len(obs), self.batch_size):
-                s = th.as_tensor(obs[i : i + self.batch_size], device=device)
-                z = th.as_tensor(actions[i : i + self.batch_size], dtype=th.float32, device=device)
-                out.append(decoder(s, z).cpu().numpy())
-        return unscale_action(self.wrapper.env.action_space, np.concatenate(out)).astype(np.float32)
+        env_space = self.wrapper.env.action_space
+        return self.wrapper.decoder.env_actions(observations, actions, env_space, self.batch_size).astype(np.float32)  # type: ignore[arg-type]
 
     __call__ = env_actions
 
@@ -104,11 +95,11 @@ class ModelPolicy:
         """The dataset's actions in the model's units (N, model_act_dim): PLAS's latent buffer actions, else as stored.
 
         For a latent model they are the CVAE encoder means clipped to the box (residuals 0), what
-        :meth:`~sb3_latent.plas.LatentActionWrapper.latent_buffer` trains it on.
+        :meth:`~sb3_latent.plas.LatentReplayBuffer.encode` trains it on.
         """
         if self.wrapper is None:
             return data.actions
-        buffer = self.wrapper.latent_buffer(data, device="cpu")
+        buffer = LatentReplayBuffer.encode(data, self.wrapper.decoder, device="cpu")
         return unscale_action(self.wrapper.action_space, buffer.actions.reshape(len(data), -1)).astype(np.float32)
 
 

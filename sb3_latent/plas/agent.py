@@ -1,7 +1,8 @@
 """One artifact for a trained PLAS agent: the SB3 zip, the CVAE file and a small JSON, in one folder.
 
 The loaded agent's ``predict`` maps raw env observations to raw env actions (latent policy, then
-decoder, then the env's action bounds), so deployment needs no wrapper in the loop.
+decoder, then the env's action bounds), so deployment needs no wrapper in the loop. The model in
+the folder is loaded by :func:`sb3_latent.plas.load_plas`, the one loader of PLAS models.
 """
 
 from __future__ import annotations
@@ -9,20 +10,22 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import warnings
 from contextlib import ExitStack
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from minari.serialization import deserialize_space, serialize_space
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
-from stable_baselines3.common.save_util import load_from_zip_file
 
 from sb3_latent.atomic import atomic_path
-from sb3_latent.data.spaces import flatten_observations, unscale_action
+from sb3_latent.data.spaces import flatten_observations
 from sb3_latent.models.cvae import ConditionalVAE
-from sb3_latent.plas.decoding import LatentActionDecoder
+from sb3_latent.plas.decoding import LatentActionDecoder, latent_action_dim
+from sb3_latent.plas.wrapper import find_latent_wrapper
 
 AGENT_FILE = "agent.json"
 MODEL_FILE = "model.zip"
@@ -44,7 +47,7 @@ def save_plas_agent(
     renamed into place only when all are whole, so an interrupted save leaves the previous agent.
 
     Observation normalisation statistics travel inside both (the policy's features extractor and
-    the CVAE's buffers). ``LatentActionWrapper.save_agent(path_dir, model)`` fills the spaces in.
+    the CVAE's buffers). :func:`save_env_agent` fills the CVAE and the spaces in from the model's env.
 
     :param path_dir: Folder to write (created if needed).
     :param model: The trained TD3 / PLAS acting in the latent space.
@@ -59,7 +62,7 @@ def save_plas_agent(
         phi = float(getattr(model.policy, "phi", 0.0))
     latent_space = model.action_space
     assert isinstance(latent_space, spaces.Box)
-    expected = cvae.latent_dim + (cvae.action_dim if phi > 0 else 0)
+    expected = latent_action_dim(cvae.latent_dim, cvae.action_dim, phi)
     if latent_space.shape != (expected,):
         raise ValueError(
             f"the model acts in {latent_space}, the CVAE (with phi={phi}) expects {expected} components"
@@ -98,6 +101,23 @@ def save_plas_agent(
         with open(model_tmp, "wb") as f:
             model.save(f)
         agent_tmp.write_text(json.dumps(meta, indent=2))
+
+
+def save_env_agent(path_dir: str | os.PathLike, model: OffPolicyAlgorithm, env: Any) -> None:
+    """:func:`save_plas_agent` with the CVAE and spaces of the :class:`LatentActionWrapper` in ``env``.
+
+    The agent takes the raw env's observations: under a ``FlattenObservation`` (``data.make_env()``
+    flattens Dict observations) that is the space it flattens.
+    """
+    wrapper = find_latent_wrapper(env)
+    if wrapper is None:
+        raise ValueError("save_env_agent saves a model acting in a LatentActionWrapper; env holds none")
+    inner = wrapper.env
+    while isinstance(inner, gym.Wrapper) and not isinstance(inner, gym.wrappers.FlattenObservation):
+        inner = inner.env
+    flattened = isinstance(inner, gym.wrappers.FlattenObservation)
+    raw_space = inner.env.observation_space if flattened else wrapper.env.observation_space
+    save_plas_agent(path_dir, model, wrapper.cvae, wrapper.env.action_space, raw_space)  # type: ignore[arg-type]
 
 
 class PLASAgent:
@@ -145,12 +165,7 @@ class PLASAgent:
         """Raw env action(s) for raw observation(s), as ``(actions, None)`` like SB3's ``predict``."""
         obs, single = self._flatten(observation)
         latents, _ = self.model.predict(obs, deterministic=deterministic)
-        with th.inference_mode():
-            scaled = self.decoder(
-                th.as_tensor(obs, device=self.device),
-                th.as_tensor(latents, dtype=th.float32, device=self.device),
-            )
-        actions = unscale_action(self.action_space, scaled.cpu().numpy())
+        actions = self.decoder.env_actions(obs, latents, self.action_space)
         return (actions[0] if single else actions), None
 
 
@@ -171,31 +186,27 @@ def load_latent_model(
     env: Any = None,
     device: th.device | str = "auto",
 ) -> OffPolicyAlgorithm:
-    """Load a model acting in a CVAE's latent space, its policy pointed at ``cvae_path``.
+    """Deprecated: ``load_plas(model_path, env, cvae_path, algorithm=algorithm)[0]`` (:func:`sb3_latent.plas.load_plas`)."""
+    from sb3_latent.plas.pipeline import load_plas
 
-    A :class:`LatentTD3Policy` records the CVAE file it was built with by absolute path; a copied
-    or moved run folder has its own copy, so the saved ``policy_kwargs["cvae"]`` is rewritten.
-    """
-    saved, _, _ = load_from_zip_file(model_path, device="cpu", print_system_info=False)
-    policy_kwargs = dict((saved or {}).get("policy_kwargs") or {})
-    custom_objects = {}
-    if "cvae" in policy_kwargs:
-        policy_kwargs["cvae"] = os.path.abspath(os.fspath(cvae_path))
-        custom_objects["policy_kwargs"] = policy_kwargs
-    return algorithm.load(model_path, env=env, device=device, custom_objects=custom_objects)
+    warnings.warn("load_latent_model is deprecated: use sb3_latent.plas.load_plas", DeprecationWarning, stacklevel=2)
+    return load_plas(model_path, env, cvae_path, algorithm=algorithm, device=device)[0]
 
 
 def load_plas_agent(path: str | os.PathLike, device: th.device | str = "cpu") -> PLASAgent:
-    """Load a folder written by :func:`save_plas_agent`."""
+    """Load a folder written by :func:`save_plas_agent` as a :class:`PLASAgent` (its model by :func:`~sb3_latent.plas.load_plas`)."""
     path = os.fspath(path)
     with open(os.path.join(path, AGENT_FILE)) as f:
         meta = json.load(f)
     if meta.get("format") != _FORMAT:
         raise ValueError(f"{path} is not a PLAS agent folder")
+    from sb3_latent.plas.pipeline import load_plas
+
     cvae_path = os.path.join(path, CVAE_FILE)
-    model_path = os.path.join(path, MODEL_FILE)
     cvae = ConditionalVAE.load(cvae_path, device=device)
-    model = load_latent_model(_algorithm_class(meta["algorithm"]), model_path, cvae_path, device=device)
+    model, _ = load_plas(
+        os.path.join(path, MODEL_FILE), None, cvae_path, algorithm=_algorithm_class(meta["algorithm"]), device=device
+    )
     model.policy.set_training_mode(False)
 
     decoder = LatentActionDecoder(cvae, meta["max_latent_action"], meta["phi"])

@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+import copy
 from typing import Any, NamedTuple
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.utils import get_device
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_latent.data.buffer import OfflineReplayBuffer
+from sb3_latent.plas.decoding import LatentActionDecoder
 
 
 class LatentReplayBufferSamples(NamedTuple):
@@ -48,6 +51,40 @@ class LatentReplayBuffer(OfflineReplayBuffer):
         """Buffer of ``data`` (an ``OfflineData``) with ``latents`` (N, k) in units of ``latent_space``."""
         buffer = cls.from_data(data, device=device, actions=latents, action_space=latent_space)
         buffer.env_actions = np.asarray(data.scaled_actions(), dtype=np.float32).reshape(len(data), 1, -1)
+        buffer.refresh_tensors()
+        return buffer
+
+    @classmethod
+    def encode(
+        cls, data: Any, decoder: LatentActionDecoder, device: th.device | str = "auto", chunk_size: int = 65_536
+    ) -> LatentReplayBuffer:
+        """The offline buffer of ``data`` (an ``sb3_latent.data.OfflineData``) in ``decoder``'s latent space.
+
+        Its ``actions`` are the dataset actions' encoder means mu(s, a), clipped to the latent box
+        (residual components 0 when ``phi > 0``): what a stock TD3 on the latent env trains on. It
+        also keeps the dataset's own actions (``env_actions``), which :class:`~sb3_latent.plas.PLAS`'s
+        critic uses, and their decoded latents ``D(s, mu(s, a))`` (``decoded_actions``), computed
+        here once, in chunks on ``device``, for the stock critic.
+        """
+        device = get_device(device)
+        if device != decoder.device:
+            decoder = LatentActionDecoder(copy.deepcopy(decoder.cvae).to(device), decoder.max_latent_action, decoder.phi)
+        encoder, box = decoder.cvae, decoder.max_latent_action
+        obs = th.as_tensor(np.asarray(data.observations, dtype=np.float32), device=device)
+        if obs.shape[1:] != (encoder.obs_dim,):
+            raise ValueError(
+                f"data observations have shape {tuple(obs.shape)}, the CVAE takes {encoder.obs_dim}-d"
+            )
+        actions = th.as_tensor(np.asarray(data.scaled_actions(), dtype=np.float32), device=device)
+        chunks = range(0, obs.shape[0], chunk_size)
+        with th.inference_mode():
+            latents = th.cat([encoder.encode_mean(obs[i : i + chunk_size], actions[i : i + chunk_size]) for i in chunks])
+            latents = latents.clamp(-box, box)
+            if decoder.phi > 0:
+                latents = th.cat([latents, th.zeros_like(actions)], dim=1)
+            decoded = th.cat([decoder(obs[i : i + chunk_size], latents[i : i + chunk_size]) for i in chunks])
+        buffer = cls.from_latents(data, latents.cpu().numpy(), decoder.latent_space, device=device)
+        buffer.decoded_actions = decoded.cpu().numpy().reshape(len(data), 1, -1)
         buffer.refresh_tensors()
         return buffer
 

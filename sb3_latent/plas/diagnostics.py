@@ -33,6 +33,7 @@ import torch as th
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from sb3_latent.plas.buffers import LatentReplayBuffer
+from sb3_latent.plas.decoding import latent_action_dim
 from sb3_latent.plas.policies import DecodingCritic, LatentTD3Policy
 
 #: transitions per measurement
@@ -103,7 +104,7 @@ class LatentDiagnostics:
 
         obs, latents, env_actions = batch(buffer.observations), batch(buffer.actions), batch(buffer.env_actions)
         assert obs is not None and latents is not None
-        latent_dim = latents.shape[1] - (buffer.env_action_dim if policy.phi > 0 else 0)
+        latent_dim = latents.shape[1] - latent_action_dim(0, buffer.env_action_dim, policy.phi)
         values = latent_diagnostics(policy, obs, latents, env_actions, latent_dim)
         if self._q_bound is None or self._q_bound[0] != id(buffer):
             r_max = float(np.max(buffer.rewards[:n]))

@@ -15,6 +15,8 @@
 
 from __future__ import annotations
 
+import inspect
+import os
 import sys
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -22,24 +24,31 @@ from typing import Any, NamedTuple
 import gymnasium as gym
 from stable_baselines3 import TD3
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.utils import get_device
 
 from sb3_latent.atomic import atomic_copy
 from sb3_latent.data import OfflineData
+from sb3_latent.data.spaces import flatten_env
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.offline import OFFLINE_DEFAULTS
 from sb3_latent.plas.agent import CVAE_FILE
 from sb3_latent.plas.buffers import LatentReplayBuffer
 from sb3_latent.plas.cache import cached_cvae, cvae_settings, default_cache_dir
+from sb3_latent.plas.decoding import MAX_LATENT_ACTION
 from sb3_latent.plas.diagnostics import attach_latent_diagnostics
 from sb3_latent.plas.plas import PLAS
 from sb3_latent.plas.policies import LatentTD3Policy
-from sb3_latent.plas.wrapper import LatentActionWrapper
+from sb3_latent.plas.wrapper import LatentActionWrapper, find_latent_wrapper
 
 VARIANTS = ("reference", "stock", "latent_critic")
-#: the TD3 stage's settings in the reference code (Wenxuan-Zhou/PLAS, ``algos.py``), also for stock TD3;
-#: LatentTD3Policy's actor learns at 0.1 times learning_rate (critic 1e-3, actor 1e-4)
-TD3_DEFAULTS: dict[str, Any] = {"learning_rate": 1e-3, "batch_size": 100, "policy_delay": 1, "target_policy_noise": 0.0}
+#: the TD3 stage's settings in the reference code (Wenxuan-Zhou/PLAS, ``algos.py``), read from
+#: :class:`PLAS`'s signature, also for stock TD3; LatentTD3Policy's actor learns at 0.1 times
+#: learning_rate (critic 1e-3, actor 1e-4)
+TD3_DEFAULTS: dict[str, Any] = {
+    name: inspect.signature(PLAS.__init__).parameters[name].default
+    for name in ("learning_rate", "batch_size", "policy_delay", "target_policy_noise")
+}
 
 
 class PLASSetup(NamedTuple):
@@ -58,6 +67,25 @@ def plas_class(variant: str) -> type[OffPolicyAlgorithm]:
     return PLAS if variant == "reference" else TD3
 
 
+def latent_env(
+    env: gym.Env,
+    cvae: str | os.PathLike | ConditionalVAE,
+    max_latent_action: float = MAX_LATENT_ACTION,
+    phi: float = 0.0,
+    device: str = "cpu",
+) -> LatentActionWrapper:
+    """``env`` acting in ``cvae``'s latent space: flattened (Dict observations, as the data layer
+    stores them) then wrapped in :class:`LatentActionWrapper`."""
+    return LatentActionWrapper(flatten_env(env), cvae, max_latent_action=max_latent_action, phi=phi, device=device)
+
+
+def latent_policy_kwargs(env: LatentActionWrapper, **kwargs: Any) -> dict[str, Any]:
+    """``policy_kwargs`` for :class:`LatentTD3Policy` acting in ``env`` (its CVAE file and ``phi``), then ``kwargs``."""
+    if env.cvae_path is None:
+        raise ValueError("the CVAE has no file: save it (ConditionalVAE.save) before building the policy")
+    return {"cvae": env.cvae_path, "phi": env.phi, **kwargs}
+
+
 def make_plas(
     data: OfflineData,
     variant: str = "stock",
@@ -65,7 +93,7 @@ def make_plas(
     cvae: str | Path | ConditionalVAE | None = None,
     cache_dir: str | Path | None = None,
     cvae_kwargs: dict[str, Any] | None = None,
-    max_latent_action: float = 2.0,
+    max_latent_action: float = MAX_LATENT_ACTION,
     normalize_observations: bool = True,
     env: gym.Env | None = None,
     cvae_dir: str | Path | None = None,
@@ -112,12 +140,10 @@ def make_plas(
         if isinstance(cvae, ConditionalVAE):
             raise ValueError("cvae_dir copies a CVAE file: pass cvae as a path (or None).")
         cvae = atomic_copy(cvae, Path(cvae_dir) / CVAE_FILE)
-    wrapped = LatentActionWrapper(
-        data.make_env() if env is None else env, cvae, max_latent_action=max_latent_action, phi=phi
-    )
+    wrapped = latent_env(data.make_env() if env is None else env, cvae, max_latent_action=max_latent_action, phi=phi)
     warn_on_cvae(wrapped.cvae, data, max_latent_action)
 
-    policy_kwargs = wrapped.policy_kwargs(**dict(td3_kwargs.pop("policy_kwargs", None) or {}))
+    policy_kwargs = latent_policy_kwargs(wrapped, **dict(td3_kwargs.pop("policy_kwargs", None) or {}))
     if variant == "latent_critic":
         policy_kwargs["critic_input"] = "latent"
     if normalize_observations:
@@ -131,7 +157,7 @@ def make_plas(
         policy, wrapped, seed=seed, device=device, verbose=verbose, policy_kwargs=policy_kwargs, **td3_kwargs
     )
     attach_latent_diagnostics(model)
-    return PLASSetup(model, wrapped, wrapped.latent_buffer(data, device=model.device), info)
+    return PLASSetup(model, wrapped, LatentReplayBuffer.encode(data, wrapped.decoder, device=model.device), info)
 
 
 def warn_on_cvae(cvae: ConditionalVAE, data: OfflineData, max_latent_action: float) -> str | None:
@@ -150,16 +176,43 @@ def warn_on_cvae(cvae: ConditionalVAE, data: OfflineData, max_latent_action: flo
 
 def load_plas(
     path: str | Path,
-    env: gym.Env,
+    env: gym.Env | None,
     cvae: str | Path,
     variant: str = "stock",
-    max_latent_action: float = 2.0,
+    max_latent_action: float = MAX_LATENT_ACTION,
     phi: float = 0.0,
     device: str = "auto",
-) -> tuple[OffPolicyAlgorithm, LatentActionWrapper]:
-    """A saved PLAS model (zip) back in its latent env: ``env`` wrapped with the CVAE file ``cvae``."""
-    from sb3_latent.plas.agent import load_latent_model
+    algorithm: type[OffPolicyAlgorithm] | None = None,
+) -> tuple[OffPolicyAlgorithm, LatentActionWrapper | None]:
+    """Load a saved PLAS model (zip): the one loader, which the others call.
 
-    wrapped = LatentActionWrapper(env, cvae, max_latent_action=max_latent_action, phi=phi)
-    model = load_latent_model(plas_class(variant), path, cvae, env=wrapped, device=device)
+    ``zoo.runs.load_run(run_dir)`` loads a run folder and :func:`~sb3_latent.plas.load_plas_agent` a
+    deployable ``agent/`` folder, both through this function.
+
+    A :class:`LatentTD3Policy` records the CVAE file it was built with by absolute path; a copied or
+    moved run folder has its own copy, so the saved ``policy_kwargs["cvae"]`` is pointed at ``cvae``.
+
+    :param path: The model zip (``final_model.zip``, a checkpoint, ``agent/model.zip``).
+    :param env: The raw env, wrapped here (:func:`latent_env`) unless it holds a
+        :class:`LatentActionWrapper` already; None loads the model without an env.
+    :param cvae: The CVAE file the model acts with (the run's ``cvae.safetensors``).
+    :param variant: The variant trained (:data:`VARIANTS`), which picks the class.
+    :param max_latent_action: Bound of the latent box, as trained.
+    :param phi: PLAS+P residual bound, as trained.
+    :param device: Device of the model.
+    :param algorithm: The SB3 class to load, instead of the variant's.
+    :return: The model (logging the ``plas/`` diagnostics when trained on) and its latent env
+        (None without ``env``).
+    """
+    wrapped = find_latent_wrapper(env) if env is not None else None
+    if env is not None and wrapped is None:
+        env = wrapped = latent_env(env, cvae, max_latent_action=max_latent_action, phi=phi)
+    saved, _, _ = load_from_zip_file(path, device="cpu", print_system_info=False)
+    policy_kwargs = dict((saved or {}).get("policy_kwargs") or {})
+    custom_objects = {}
+    if "cvae" in policy_kwargs:
+        policy_kwargs["cvae"] = os.path.abspath(os.fspath(cvae))
+        custom_objects["policy_kwargs"] = policy_kwargs
+    cls = algorithm if algorithm is not None else plas_class(variant)
+    model = cls.load(path, env=env, device=device, custom_objects=custom_objects)
     return attach_latent_diagnostics(model), wrapped

@@ -131,7 +131,7 @@ class PLAS(OfflineAlgorithm, TD3):
 
     def _training_data(self) -> LatentReplayBuffer:
         assert self.dataset is not None
-        return self._latent_wrapper().latent_buffer(self.dataset, device=self.device)
+        return LatentReplayBuffer.encode(self.dataset, self._latent_wrapper().decoder, device=self.device)
 
     def _setup_model(self) -> None:
         super()._setup_model()

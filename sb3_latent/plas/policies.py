@@ -14,7 +14,7 @@ from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.td3.policies import TD3Policy
 
 from sb3_latent.models.cvae import ConditionalVAE
-from sb3_latent.plas.decoding import LatentActionDecoder
+from sb3_latent.plas.decoding import LatentActionDecoder, latent_action_dim
 
 CriticInput = Literal["decoded", "latent"]
 
@@ -163,8 +163,7 @@ class LatentTD3Policy(TD3Policy):
         space = self.action_space
         if not isinstance(space, spaces.Box) or not np.allclose(space.low, -space.high):
             raise ValueError(f"expected the symmetric latent box of LatentActionWrapper, got {space}")
-        expected = cvae.latent_dim + (cvae.action_dim if self.phi > 0 else 0)
-        if space.shape != (expected,):
+        if space.shape != (latent_action_dim(cvae.latent_dim, cvae.action_dim, self.phi),):
             raise ValueError(
                 f"action space {space} does not match the CVAE (latent_dim={cvae.latent_dim}, "
                 f"action_dim={cvae.action_dim}) with phi={self.phi}"

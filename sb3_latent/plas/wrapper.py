@@ -9,13 +9,12 @@ from typing import TYPE_CHECKING, Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.utils import get_device
 
-from sb3_latent.data.spaces import needs_flattening, unscale_action
+from sb3_latent.data.spaces import bounded_box_problem, needs_flattening
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.plas.buffers import LatentReplayBuffer
-from sb3_latent.plas.decoding import LatentActionDecoder
+from sb3_latent.plas.decoding import MAX_LATENT_ACTION, LatentActionDecoder
 
 if TYPE_CHECKING:
     from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -50,15 +49,6 @@ def find_latent_wrapper(env: Any) -> LatentActionWrapper | None:
     return None
 
 
-def latent_box(latent_dim: int, max_latent_action: float, phi: float, action_dim: int) -> spaces.Box:
-    """The latent action space: ``latent_dim`` components in [-max_latent_action, max_latent_action],
-    then, when ``phi > 0``, ``action_dim`` residual components in [-1, 1]."""
-    high = np.full(latent_dim, max_latent_action, dtype=np.float32)
-    if phi > 0:
-        high = np.concatenate([high, np.ones(action_dim, dtype=np.float32)])
-    return spaces.Box(-high, high, dtype=np.float32)
-
-
 class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Replace an env's action space by the latent space of a trained :class:`ConditionalVAE` (PLAS).
 
@@ -73,9 +63,15 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``|delta|_inf <= phi``. Unlike the reference, whose perturbation net sees (s, D(s, z)), the
     residual here is an output of the same actor as z (both functions of s).
 
-    Observations: an env whose observation space is not a 1-D Box (e.g. Dict) is flattened as
-    ``gymnasium.wrappers.FlattenObservation`` does (same order), which is what the data layer
-    stores; an env already wrapped in ``FlattenObservation`` works as is.
+    Observations pass through unchanged and must be flat (a 1-D Box), as the data layer stores
+    them: wrap a Dict-observation env in ``gymnasium.wrappers.FlattenObservation`` first
+    (``data.make_env()`` and :func:`sb3_latent.plas.pipeline.latent_env` do).
+
+    The rest of PLAS lives elsewhere: the dataset in this latent space is
+    :meth:`LatentReplayBuffer.encode <sb3_latent.plas.buffers.LatentReplayBuffer.encode>`, the policy's
+    arguments :func:`~sb3_latent.plas.pipeline.latent_policy_kwargs`, the deployable folder
+    :func:`~sb3_latent.plas.agent.save_env_agent` (:meth:`latent_buffer`, :meth:`policy_kwargs` and
+    :meth:`save_agent` call them).
 
     Vectorised envs: wrap each sub-env, e.g. with SB3
     ``make_vec_env("Hopper-v5", n_envs=4, wrapper_class=LatentActionWrapper, wrapper_kwargs={"cvae": path})``
@@ -108,7 +104,7 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self,
         env: gym.Env,
         cvae: str | os.PathLike | ConditionalVAE,
-        max_latent_action: float = 2.0,
+        max_latent_action: float = MAX_LATENT_ACTION,
         phi: float = 0.0,
         device: th.device | str = "cpu",
     ):
@@ -120,22 +116,23 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.Wrapper.__init__(self, env)
 
         inner_action_space = env.action_space
-        if not isinstance(inner_action_space, spaces.Box):
+        problem = bounded_box_problem(inner_action_space)
+        if problem == "not a Box":
             raise TypeError(f"LatentActionWrapper needs a Box action space, got {inner_action_space}")
-        if not (np.all(np.isfinite(inner_action_space.low)) and np.all(np.isfinite(inner_action_space.high))):
+        if problem is not None:
             raise ValueError(f"LatentActionWrapper needs a bounded action space, got {inner_action_space}")
         if inner_action_space.shape != (model.action_dim,):
             raise ValueError(
                 f"the CVAE decodes {model.action_dim}-d actions but the env's action space is {inner_action_space}"
             )
-        inner_obs_space = env.observation_space
-        self._flatten_obs = needs_flattening(inner_obs_space)
-        if self._flatten_obs:
-            self.observation_space = spaces.flatten_space(inner_obs_space)
-        obs_dim = int(np.prod(self.observation_space.shape))
-        if obs_dim != model.obs_dim:
+        if needs_flattening(env.observation_space):
             raise ValueError(
-                f"the CVAE takes {model.obs_dim}-d observations, the (flattened) env gives {obs_dim}"
+                f"LatentActionWrapper takes flat observations (a 1-D Box), got {env.observation_space}: wrap the "
+                "env in gymnasium.wrappers.FlattenObservation first (data.make_env() does)"
+            )
+        if env.observation_space.shape != (model.obs_dim,):
+            raise ValueError(
+                f"the CVAE takes {model.obs_dim}-d observations, the env gives {env.observation_space.shape[0]}"
             )
 
         self.cvae = model
@@ -144,20 +141,19 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.max_latent_action = float(max_latent_action)
         self.phi = float(phi)
         self.decoder = LatentActionDecoder(model, self.max_latent_action, self.phi)
-        self.action_space = latent_box(model.latent_dim, self.max_latent_action, self.phi, model.action_dim)
-        self._obs: th.Tensor | None = None
-
-    def _observe(self, obs: Any) -> Any:
-        if self._flatten_obs:
-            obs = spaces.flatten(self.env.observation_space, obs)
-        self._obs = th.as_tensor(np.asarray(obs, dtype=np.float32), device=self.device).reshape(1, -1)
-        return obs
+        self.action_space = self.decoder.latent_space
+        self._obs: np.ndarray | None = None
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         return self._observe(obs), info
+
+    def _observe(self, obs: Any) -> Any:
+        """Keep ``obs``, which the next action is decoded with."""
+        self._obs = np.asarray(obs, dtype=np.float32).reshape(1, -1)
+        return obs
 
     def decode(self, latent_action: np.ndarray) -> np.ndarray:
         """The env action (in the inner env's units) that ``step(latent_action)`` would send now."""
@@ -168,9 +164,7 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             self.action_space.low,
             self.action_space.high,
         )
-        with th.inference_mode():
-            scaled = self.decoder(self._obs, th.as_tensor(z, device=self.device).reshape(1, -1))
-        return unscale_action(self.env.action_space, scaled[0].cpu().numpy())  # type: ignore[arg-type]
+        return self.decoder.env_actions(self._obs, z.reshape(1, -1), self.env.action_space)[0]  # type: ignore[arg-type]
 
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(self.decode(action))
@@ -179,53 +173,17 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def latent_buffer(
         self, data: Any, device: th.device | str = "auto", chunk_size: int = 65_536
     ) -> LatentReplayBuffer:
-        """The offline buffer of ``data`` (an ``sb3_latent.data.OfflineData``) in this latent space.
-
-        Its ``actions`` are the dataset actions' encoder means mu(s, a), clipped to the latent box
-        (residual components 0 when ``phi > 0``): what a stock TD3 on this env trains on. It also
-        keeps the dataset's own actions (``env_actions``), which :class:`PLAS`'s critic uses, and
-        their decoded latents ``D(s, mu(s, a))`` (``decoded_actions``), computed here once, in
-        chunks on ``device``, for the stock critic.
-        """
-        device = get_device(device)
-        encoder = self.cvae if device == self.device else copy.deepcopy(self.cvae).to(device)
-        obs = th.as_tensor(np.asarray(data.observations, dtype=np.float32), device=device)
-        if obs.shape[1:] != (encoder.obs_dim,):
-            raise ValueError(
-                f"data observations have shape {tuple(obs.shape)}, the CVAE takes {encoder.obs_dim}-d"
-            )
-        actions = th.as_tensor(np.asarray(data.scaled_actions(), dtype=np.float32), device=device)
-        with th.inference_mode():
-            latents = th.cat(
-                [
-                    encoder.encode_mean(obs[i : i + chunk_size], actions[i : i + chunk_size])
-                    for i in range(0, obs.shape[0], chunk_size)
-                ]
-            ).clamp(-self.max_latent_action, self.max_latent_action)
-            if self.phi > 0:
-                latents = th.cat([latents, th.zeros_like(actions)], dim=1)
-            decoder = self.decoder if device == self.device else LatentActionDecoder(encoder, self.max_latent_action, self.phi)
-            decoded = th.cat([decoder(obs[i : i + chunk_size], latents[i : i + chunk_size])
-                              for i in range(0, obs.shape[0], chunk_size)])  # fmt: skip
-        buffer = LatentReplayBuffer.from_latents(data, latents.cpu().numpy(), self.action_space, device=device)
-        buffer.decoded_actions = decoded.cpu().numpy().reshape(len(data), 1, -1)
-        buffer.refresh_tensors()
-        return buffer
+        """The offline buffer of ``data`` in this latent space: :meth:`LatentReplayBuffer.encode` with this decoder."""
+        return LatentReplayBuffer.encode(data, self.decoder, device=device, chunk_size=chunk_size)
 
     def policy_kwargs(self, **kwargs: Any) -> dict[str, Any]:
-        """``policy_kwargs`` for :class:`LatentTD3Policy` matching this wrapper (CVAE path and ``phi``)."""
-        if self.cvae_path is None:
-            raise ValueError("the CVAE has no file: save it (ConditionalVAE.save) before building the policy")
-        return {"cvae": self.cvae_path, "phi": self.phi, **kwargs}
+        """``policy_kwargs`` for :class:`LatentTD3Policy` matching this wrapper (:func:`~sb3_latent.plas.pipeline.latent_policy_kwargs`)."""
+        from sb3_latent.plas.pipeline import latent_policy_kwargs
+
+        return latent_policy_kwargs(self, **kwargs)
 
     def save_agent(self, path_dir: str | os.PathLike, model: OffPolicyAlgorithm) -> None:
-        """Save ``model`` with this wrapper's CVAE and spaces as one deployable artifact (see ``save_plas_agent``)."""
-        from sb3_latent.plas.agent import save_plas_agent
+        """Save ``model`` with this wrapper's CVAE and spaces as one deployable folder (:func:`~sb3_latent.plas.agent.save_env_agent`)."""
+        from sb3_latent.plas.agent import save_env_agent
 
-        # The agent takes the raw env's observations: look past a FlattenObservation
-        # (data.make_env() flattens Dict observations) to the space it flattens.
-        inner = self.env
-        while isinstance(inner, gym.Wrapper) and not isinstance(inner, gym.wrappers.FlattenObservation):
-            inner = inner.env
-        raw_space = inner.env.observation_space if isinstance(inner, gym.wrappers.FlattenObservation) else self.env.observation_space
-        save_plas_agent(path_dir, model, self.cvae, self.env.action_space, raw_space)
+        save_env_agent(path_dir, model, self)

@@ -372,9 +372,9 @@ class PLASAlgo(Algo):
     def wrap_env(
         self, env: gym.Env, run_dir: Path, hyperparams: dict[str, Any], device: str = "cpu"
     ) -> gym.Env:
-        from sb3_latent.plas import LatentActionWrapper
+        from sb3_latent.plas.pipeline import latent_env
 
-        return LatentActionWrapper(env, Path(run_dir) / CVAE_FILE, device=device, **self._latent(hyperparams))
+        return latent_env(env, Path(run_dir) / CVAE_FILE, device=device, **self._latent(hyperparams))
 
     def load(
         self, path: str | Path, env: gym.Env, run_dir: Path, hyperparams: dict[str, Any], device: str = "auto"
@@ -387,9 +387,15 @@ class PLASAlgo(Algo):
     def resume_data(
         self, model: OffPolicyAlgorithm, data: OfflineData, env: gym.Env, hyperparams: dict[str, Any]
     ) -> Any:
+        from sb3_latent.plas import LatentReplayBuffer, find_latent_wrapper
+
         _, own = self.split(hyperparams)
-        return env.latent_buffer(self.prepare_data(data, own), device=model.device)  # type: ignore[attr-defined]
+        wrapper = find_latent_wrapper(env)
+        assert wrapper is not None
+        return LatentReplayBuffer.encode(self.prepare_data(data, own), wrapper.decoder, device=model.device)
 
     def save_artifacts(self, model: OffPolicyAlgorithm, env: gym.Env, run_dir: Path) -> dict[str, str]:
-        env.save_agent(Path(run_dir) / "agent", model)  # type: ignore[attr-defined]
+        from sb3_latent.plas.agent import save_env_agent
+
+        save_env_agent(Path(run_dir) / "agent", model, env)
         return {"agent": "agent", "cvae": CVAE_FILE}
