@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import copy
 from typing import Any
+
+from sb3_latent.plas.cache import DEFAULT_CVAE_SETTINGS
+from sb3_latent.plas.decoding import MAX_LATENT_ACTION
 
 #: keys an rl-zoo config may hold that make no sense offline, with the reason given to the user
 REJECTED_KEYS: dict[str, str] = {
@@ -47,15 +51,14 @@ COMMON_KEYS: dict[str, Any] = {
 }
 #: data keys of algorithms that do not normalise from the dataset themselves
 DATA_KEYS: dict[str, Any] = {"normalize_observations": True, "reward_scale": 1.0, "reward_shift": 0.0}
-#: the PLAS stages' own keys (CVAE and latent space); plas_p adds ``phi``
+#: the PLAS stages' own keys (CVAE and latent space), defaults the reference code's (the CVAE's from
+#: ``plas.cache.DEFAULT_CVAE_SETTINGS``, ``n_steps`` as ``cvae_n_timesteps``); plas_p adds ``phi``
 PLAS_KEYS: dict[str, Any] = {
     "variant": "stock",  # SB3's own TD3; benchmarks/README.md compares it with "reference"
-    "cvae_n_timesteps": 500_000,
-    "cvae_batch_size": 100,
-    "cvae_learning_rate": 1e-4,
-    "cvae_hidden_sizes": [750, 750],
-    "cvae_latent_dim": None,
-    "cvae_kl_weight": 0.5,
-    "cvae_seed": 0,
-    "max_latent_action": 2.0,
+    **{
+        "cvae_n_timesteps" if name == "n_steps" else f"cvae_{name}": copy.deepcopy(value)
+        for name, value in DEFAULT_CVAE_SETTINGS.items()
+        if name != "normalize_observations"  # a data key (DATA_KEYS), shared with the TD3 stage
+    },
+    "max_latent_action": MAX_LATENT_ACTION,
 }
