@@ -31,13 +31,14 @@ from tests import test_contract as contract
 
 ATOL = 1e-5
 BATCH = 7  # not the batch size the graphs are traced with (3)
+SMALL = [32, 32]  # hidden sizes of the small diffusion models built here
 EXTRA = "needs the export extra: pip install 'sb3-latent[export]'"
 FORMATS = ("onnx", "torchscript")
 # torch >= 2.10 marks torch.jit deprecated; the TorchScript format is still what the issue asks for
 pytestmark = pytest.mark.filterwarnings(r"ignore:`torch\.jit\.\w+` is deprecated:DeprecationWarning")
 
-# the contract's module-scoped fixtures: the dataset, the tiny CVAE, the trained runs, the loaded PLAS agent
-pendulum, cvae, runs, predictors = contract.pendulum, contract.cvae, contract.runs, contract.predictors
+# the contract's module-scoped fixtures: the dataset, its work folder, the trained runs, the loaded PLAS agent
+pendulum, workdir, runs, predictors = contract.pendulum, contract.workdir, contract.runs, contract.predictors
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +120,7 @@ def test_diffusion_samplers(kwargs, fmt, pendulum, tmp_path, request):
     if fmt == "onnx":
         request.getfixturevalue("ort")
     model = DQS("DiffusionPolicy", pendulum.make_env(), dataset=pendulum, device="cpu", seed=0,
-                policy_kwargs=dict(net_arch=contract.SMALL, critic_net_arch=contract.SMALL), **kwargs)
+                policy_kwargs=dict(net_arch=SMALL, critic_net_arch=SMALL), **kwargs)
     noise = predict_noise(model, pendulum.observations[:BATCH])
     n, t = model.policy.n_action_candidates, model.policy.n_diffusion_steps
     assert noise["noise"].shape == (BATCH, n, t, 1)
