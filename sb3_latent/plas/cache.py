@@ -10,6 +10,7 @@ reader never sees half a file.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import os
 import time
@@ -22,21 +23,22 @@ from filelock import FileLock
 from sb3_latent.atomic import atomic_path, atomic_write_text
 from sb3_latent.data import OfflineData
 from sb3_latent.plas.agent import CVAE_FILE
+from sb3_latent.plas.cvae_training import train_cvae
 
 #: where ``make_plas`` keeps CVAEs when no ``cache_dir`` is given
 CACHE_ENV_VAR = "SB3_LATENT_CVAE_CACHE"
 
-#: train_cvae's settings with the reference code's values (Zhou et al. 2020)
+#: train_cvae's settings with the reference code's values (Zhou et al. 2020), read from its signature;
+#: a seed and observation normalisation are on by default here (one CVAE per dataset, reused by every seed)
 DEFAULT_CVAE_SETTINGS: dict[str, Any] = {
-    "n_steps": 500_000,
-    "batch_size": 100,
-    "learning_rate": 1e-4,
-    "hidden_sizes": [750, 750],
-    "latent_dim": None,
-    "kl_weight": 0.5,
+    **{
+        name: inspect.signature(train_cvae).parameters[name].default
+        for name in ("n_steps", "batch_size", "learning_rate", "hidden_sizes", "latent_dim", "kl_weight")
+    },
     "seed": 0,
     "normalize_observations": True,
 }
+DEFAULT_CVAE_SETTINGS["hidden_sizes"] = list(DEFAULT_CVAE_SETTINGS["hidden_sizes"])
 
 
 def default_cache_dir() -> Path:
@@ -91,8 +93,6 @@ def cached_cvae(
         also ``cvae_wall_s`` and ``cvae_gradient_steps_per_s``).
     """
     from stable_baselines3.common.logger import configure
-
-    from sb3_latent.plas.cvae_training import train_cvae
 
     key = cvae_cache_key(data, settings)
     folder = Path(cache_dir) / key
