@@ -197,7 +197,7 @@ def test_q_error_of_plas_judges_latent_actions_and_drops_truncated_tails(runs):
 def test_q_error_needs_a_critic(runs, capsys):
     from sb3_latent.cli import main
 
-    with pytest.raises(NoCriticError, match="no critic"):
+    with pytest.raises(NoCriticError, match=r"no critic .*\(td3, td3bc, iql, plas, plas_p, dqs, diffusion_ql\)"):
         q_error(runs["bc"], n_episodes=1, device="cpu")
     with pytest.raises(NoCriticError, match="trained no critic"):
         q_error(runs["diffusion_bc"], n_episodes=1, device="cpu")

@@ -17,6 +17,7 @@ from sb3_latent.data import OfflineData
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.plas import LatentActionWrapper, latent_env
 from sb3_latent.plas.buffers import LatentReplayBuffer
+from sb3_latent.plas.decoding import latent_action_dim
 
 RECORDING_ID = "sb3_latent_test/Recording-v0"
 LOW = np.array([0.0, -2.0], np.float32)
@@ -246,6 +247,28 @@ def test_latent_buffer(cvae_path, phi):
     batch = buffer.sample(8)
     assert batch.actions.shape == (8, env.action_space.shape[0]) and batch.env_actions.shape == (8, 2)
     assert batch.discounts is None
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.2])
+def test_decoder_batches_decode_as_the_wrapper_steps(cvae_path, phi):
+    """One decoding for every caller: the decoder's NumPy batch form, in chunks or not, is ``step``'s
+    (up to float rounding: a matrix product's rounding depends on the batch size)."""
+    env = LatentActionWrapper(RecordingEnv(), cvae_path, phi=phi)
+    decoder = env.decoder
+    assert decoder.latent_space == env.action_space
+    assert decoder.input_dim == latent_action_dim(decoder.latent_dim, decoder.action_dim, phi) == (6 if phi else 4)
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (9, 3)).astype(np.float32)
+    latents = np.stack([env.action_space.sample() for _ in range(9)])
+    actions = decoder.env_actions(obs, latents, RecordingEnv.action_space)
+    np.testing.assert_allclose(decoder.env_actions(obs, latents, RecordingEnv.action_space, batch_size=4), actions,
+                               atol=1e-6)  # fmt: skip
+    for o, z, a in zip(obs, latents, actions, strict=True):
+        env._observe(o)
+        np.testing.assert_allclose(env.decode(z), a, atol=1e-6)
+        np.testing.assert_array_equal(env.decode(z), decoder.env_actions(o[None], z[None], RecordingEnv.action_space)[0])
+    scaled = latents / env.action_space.high
+    np.testing.assert_allclose(decoder.decode_batch(obs, scaled, scaled=True), decoder.decode_batch(obs, latents), atol=1e-6)
 
 
 def test_doctest_example():

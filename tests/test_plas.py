@@ -24,10 +24,12 @@ from sb3_latent.plas import (
     LatentActionWrapper,
     LatentTD3Policy,
     latent_env,
+    load_plas,
     load_plas_agent,
     save_env_agent,
     save_plas_agent,
 )
+from sb3_latent.plas.agent import load_latent_model
 from sb3_latent.plas.cvae_training import train_cvae
 from sb3_latent.plas.policies import DecodingCritic, lr_scaled
 
@@ -354,6 +356,15 @@ def test_save_load_identical_actions(data, cvae_path, test_obs, tmp_path, phi):
     env.reset(seed=0)
     env._observe(test_obs[3])
     np.testing.assert_allclose(env.decode(latents[3]), actions[3], atol=1e-6)
+    # load_plas is the one loader: without an env it gives the model alone, with one its latent env;
+    # load_latent_model is a deprecated alias of it
+    alone, none = load_plas(tmp_path / "model.zip", None, cvae_path, algorithm=PLAS, device="cpu")
+    assert none is None
+    np.testing.assert_array_equal(alone.predict(test_obs, deterministic=True)[0], latents)
+    with pytest.warns(DeprecationWarning, match="load_plas"):
+        old = load_latent_model(PLAS, tmp_path / "model.zip", cvae_path, env=env, device="cpu")
+    assert old.get_env().envs[0].env is env  # an env already latent is taken as it is (under SB3's Monitor)
+    np.testing.assert_array_equal(old.predict(test_obs, deterministic=True)[0], latents)
 
 
 def test_agent_with_dict_observations(tmp_path):
