@@ -15,8 +15,9 @@ from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_latent.data import OfflineData
 from sb3_latent.models.cvae import ConditionalVAE
-from sb3_latent.plas import LatentActionWrapper
+from sb3_latent.plas import LatentActionWrapper, latent_env
 from sb3_latent.plas.buffers import LatentReplayBuffer
+from sb3_latent.plas.decoding import latent_action_dim
 
 RECORDING_ID = "sb3_latent_test/Recording-v0"
 LOW = np.array([0.0, -2.0], np.float32)
@@ -153,18 +154,22 @@ def test_rejects_mismatched_envs(cvae_path):
 
 
 def test_dict_observations(tmp_path):
-    # DictPoint (tests/envs.py): Dict observations that flatten to 9 dims, 2-D actions in [-1, 1]
+    # DictPoint (tests/envs.py): Dict observations that flatten to 9 dims, 2-D actions in [-1, 1].
+    # The wrapper keeps the observation space, so it takes flat ones only; latent_env flattens first.
     inner = gym.make("sb3_latent_test/DictPoint-v0")
     flat_space = spaces.flatten_space(inner.observation_space)
     path = tmp_path / "cvae.safetensors"
     ConditionalVAE(flat_space.shape[0], 2, hidden_sizes=(16,)).save(path)
 
-    env = LatentActionWrapper(inner, path)
+    with pytest.raises(ValueError, match="FlattenObservation"):
+        LatentActionWrapper(inner, path)
+    env = latent_env(gym.make("sb3_latent_test/DictPoint-v0"), path)
     assert env.observation_space == flat_space
     reference = gym.wrappers.FlattenObservation(gym.make("sb3_latent_test/DictPoint-v0"))
     already_flat = LatentActionWrapper(
         gym.wrappers.FlattenObservation(gym.make("sb3_latent_test/DictPoint-v0")), path
     )
+    assert already_flat.observation_space == flat_space
     obs, _ = env.reset(seed=0)
     ref_obs, _ = reference.reset(seed=0)
     flat_obs, _ = already_flat.reset(seed=0)
@@ -175,7 +180,7 @@ def test_dict_observations(tmp_path):
         obs, *_ = env.step(z)
         flat_obs, *_ = already_flat.step(z)
         np.testing.assert_array_equal(obs, flat_obs)
-    sb3_check_env(LatentActionWrapper(gym.make("sb3_latent_test/DictPoint-v0"), path), warn=False)
+    sb3_check_env(latent_env(gym.make("sb3_latent_test/DictPoint-v0"), path), warn=False)
 
 
 @pytest.mark.filterwarnings("ignore:.*render_mode")
@@ -242,6 +247,28 @@ def test_latent_buffer(cvae_path, phi):
     batch = buffer.sample(8)
     assert batch.actions.shape == (8, env.action_space.shape[0]) and batch.env_actions.shape == (8, 2)
     assert batch.discounts is None
+
+
+@pytest.mark.parametrize("phi", [0.0, 0.2])
+def test_decoder_batches_decode_as_the_wrapper_steps(cvae_path, phi):
+    """One decoding for every caller: the decoder's NumPy batch form, in chunks or not, is ``step``'s
+    (up to float rounding: a matrix product's rounding depends on the batch size)."""
+    env = LatentActionWrapper(RecordingEnv(), cvae_path, phi=phi)
+    decoder = env.decoder
+    assert decoder.latent_space == env.action_space
+    assert decoder.input_dim == latent_action_dim(decoder.latent_dim, decoder.action_dim, phi) == (6 if phi else 4)
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-1, 1, (9, 3)).astype(np.float32)
+    latents = np.stack([env.action_space.sample() for _ in range(9)])
+    actions = decoder.env_actions(obs, latents, RecordingEnv.action_space)
+    np.testing.assert_allclose(decoder.env_actions(obs, latents, RecordingEnv.action_space, batch_size=4), actions,
+                               atol=1e-6)  # fmt: skip
+    for o, z, a in zip(obs, latents, actions, strict=True):
+        env._observe(o)
+        np.testing.assert_allclose(env.decode(z), a, atol=1e-6)
+        np.testing.assert_array_equal(env.decode(z), decoder.env_actions(o[None], z[None], RecordingEnv.action_space)[0])
+    scaled = latents / env.action_space.high
+    np.testing.assert_allclose(decoder.decode_batch(obs, scaled, scaled=True), decoder.decode_batch(obs, latents), atol=1e-6)
 
 
 def test_doctest_example():

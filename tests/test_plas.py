@@ -19,7 +19,17 @@ from sb3_latent.bc import BC
 from sb3_latent.data import OfflineData
 from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.offline import train_offline
-from sb3_latent.plas import PLAS, LatentActionWrapper, LatentTD3Policy, load_plas_agent, save_plas_agent
+from sb3_latent.plas import (
+    PLAS,
+    LatentActionWrapper,
+    LatentTD3Policy,
+    latent_env,
+    load_plas,
+    load_plas_agent,
+    save_env_agent,
+    save_plas_agent,
+)
+from sb3_latent.plas.agent import load_latent_model
 from sb3_latent.plas.cvae_training import train_cvae
 from sb3_latent.plas.policies import DecodingCritic, lr_scaled
 
@@ -346,16 +356,28 @@ def test_save_load_identical_actions(data, cvae_path, test_obs, tmp_path, phi):
     env.reset(seed=0)
     env._observe(test_obs[3])
     np.testing.assert_allclose(env.decode(latents[3]), actions[3], atol=1e-6)
+    # load_plas is the one loader: without an env it gives the model alone, with one its latent env;
+    # load_latent_model is a deprecated alias of it
+    alone, none = load_plas(tmp_path / "model.zip", None, cvae_path, algorithm=PLAS, device="cpu")
+    assert none is None
+    np.testing.assert_array_equal(alone.predict(test_obs, deterministic=True)[0], latents)
+    with pytest.warns(DeprecationWarning, match="load_plas"):
+        old = load_latent_model(PLAS, tmp_path / "model.zip", cvae_path, env=env, device="cpu")
+    assert old.get_env().envs[0].env is env  # an env already latent is taken as it is (under SB3's Monitor)
+    np.testing.assert_array_equal(old.predict(test_obs, deterministic=True)[0], latents)
 
 
 def test_agent_with_dict_observations(tmp_path):
     inner = gym.make("sb3_latent_test/DictPoint-v0")
     obs_dim = spaces.flatdim(inner.observation_space)
     ConditionalVAE(obs_dim, 2, hidden_sizes=(16,)).save(tmp_path / "cvae.safetensors")
-    env = LatentActionWrapper(inner, tmp_path / "cvae.safetensors")
+    env = latent_env(inner, tmp_path / "cvae.safetensors")  # FlattenObservation under the wrapper
     model = TD3(LatentTD3Policy, env, policy_kwargs=env.policy_kwargs(**SMALL), seed=0)
     save_plas_agent(tmp_path / "agent", model, env.cvae, inner.action_space, inner.observation_space)
     agent = load_plas_agent(tmp_path / "agent")
+    # saved from the env, the agent takes the raw Dict observations under the FlattenObservation too
+    save_env_agent(tmp_path / "from_env", model, env)
+    assert load_plas_agent(tmp_path / "from_env").observation_space == inner.observation_space
 
     raw_env = gym.make("sb3_latent_test/DictPoint-v0")
     raw_obs, _ = raw_env.reset(seed=5)

@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_latent.bc import BC
 from sb3_latent.checkpoints import (
+    CHECKPOINT_DIR,
     CHECKPOINT_PREFIX,
     AtomicCheckpointCallback,
     DeferredInterrupt,
@@ -40,8 +41,6 @@ from sb3_latent.finetune.settings import FinetuneError, FinetuneSettings, config
 from sb3_latent.offline import check_model_matches
 from sb3_latent.plas.agent import CVAE_FILE
 from sb3_latent.plas.wrapper import find_latent_wrapper
-
-CHECKPOINT_DIR = "checkpoints"
 
 
 def mixed_buffer(
