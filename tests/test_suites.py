@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +113,20 @@ def test_datasets_list_and_show_name_the_bundled_dataset_and_a_suite(hopper_id, 
     assert main(["datasets", "show", "no/such/thing-v0"]) == 2
     assert main(["datasets", "restore", "--suite", "nope"]) == 2
     assert "no committed suite 'nope'" in capsys.readouterr().err
+
+
+def test_the_committed_walker2d_suite_restores_and_trains(tmp_path, fresh_minari):
+    """A slice of the real committed data (its hashes checked in full), then one short BC run on it."""
+    from sb3_latent.zoo.training import train
+
+    manifest = json.loads((REPO / "benchmarks" / "data" / "walker2d" / "manifest.json").read_text())
+    fresh_minari()
+    restored = {r.dataset_id: r for r in restore_suite("walker2d", root=REPO / "benchmarks" / "data", max_episodes=3)}
+    assert set(restored) == set(manifest["datasets"]) and "bench/walker2d/medium-expert-v0" in restored
+    both = restored["bench/walker2d/medium-expert-v0"]
+    medium, expert = restored["bench/walker2d/medium-v0"], restored["bench/walker2d/expert-v0"]
+    assert both.episodes == medium.episodes + expert.episodes == 6  # rebuilt from its two parts
+    summary = train(algo="bc", dataset="bench/walker2d/medium-v0", n_timesteps=50, eval_freq=0, eval_episodes=1,
+                    log_folder=str(tmp_path / "logs"), no_progress=True, verbose=0, device="cpu")  # fmt: skip
+    assert summary["dataset_sha256"] == medium.dataset_sha256
+    assert summary["n_timesteps"] == 50 and np.isfinite(summary["final_return"])
