@@ -128,12 +128,16 @@ def contract_rows(names: list[str] | None = None) -> dict[str, tuple[str, dict[s
     return rows
 
 
-def build_row(row: str, data: Any, env: gym.Env, seed: int, folder: Path) -> Built:
-    """Contract row ``row``'s model on ``env``, built by its registry entry (PLAS's CVAE cached in ``folder``)."""
+def build_row(
+    row: str, data: Any, env: gym.Env, seed: int, folder: Path, overrides: dict[str, Any] | None = None
+) -> Built:
+    """Contract row ``row``'s model on ``env``, built by its registry entry (PLAS's CVAE cached in ``folder``),
+    with ``overrides`` (raw config values, e.g. ``{"learning_rate": "lin_1e-3"}``) over the row's hyperparameters."""
     from sb3_latent.zoo.config import parse_value
     from sb3_latent.zoo.registry import get_algo
 
     algo, hyperparams = contract_rows()[row]
+    hyperparams = {**hyperparams, **(overrides or {})}
     spec = get_algo(algo)
     parsed = {k: parse_value(k, v) for k, v in spec.check(dict(hyperparams)).items()}
     run_dir = folder / f"{row}-{seed}-{len(list(folder.iterdir()))}"

@@ -25,12 +25,18 @@ which maps raw observations to raw env actions and does not learn. Every predict
 8. trains on a dataset of Dict observations and acts on the env's own Dict observations
    (flattened by ``data.make_env()`` for a model, as they come for the loaded agent).
 
+And every algorithm
+
+9. resumes from the checkpoint of a Ctrl-C to the same parameters, optimizer states and learning rate
+   as an uninterrupted run (learning-rate schedules go on from the checkpoint's step).
+
 A new algorithm gets all of them from its registry entry.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import random
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -40,10 +46,11 @@ import numpy as np
 import pytest
 import torch as th
 from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 import sb3_latent.data as sd
-from sb3_latent import train_offline
+from sb3_latent import latest_checkpoint, resume_offline, train_offline
 from sb3_latent.data import OfflineData
 from sb3_latent.plas import PLASAgent, load_plas_agent, save_plas_agent
 from tests.conftest import Built, StepCounter, build_row, contract_rows, learners
@@ -286,3 +293,98 @@ def test_plas_agent_acts_as_the_trained_model(dataset, predictors, runs, request
         raw_obs, _ = raw_env.reset(seed=seed)
         latent, _ = run.model.predict(obs, deterministic=True)
         np.testing.assert_allclose(agent.predict(raw_obs), wrapper.decode(latent), atol=1e-6)
+
+
+# -- 9: resuming ------------------------------------------------------------------------------------------
+class _AtStep(BaseCallback):
+    """At gradient step ``step``: keeps the global RNG states (torch, numpy, random), then Ctrl-C if ``interrupt``."""
+
+    def __init__(self, step: int, interrupt: bool = False):
+        super().__init__()
+        self.step, self.interrupt, self.rng = step, interrupt, None
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.step:
+            self.rng = (th.get_rng_state(), np.random.get_state(), random.getstate())
+            if self.interrupt:
+                raise KeyboardInterrupt
+        return True
+
+
+class _SetRng(BaseCallback):
+    """Sets the global RNG states at the start of training (after ``load``, which reseeds them with the model's seed)."""
+
+    def __init__(self, rng):
+        super().__init__()
+        self.rng = rng
+
+    def _on_training_start(self) -> None:
+        torch_state, np_state, py_state = self.rng
+        th.set_rng_state(torch_state)
+        np.random.set_state(np_state)
+        random.setstate(py_state)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("name", ALGORITHMS)
+def test_a_run_interrupted_and_resumed_ends_where_an_uninterrupted_one_does(name, pendulum, workdir):
+    """Ctrl-C at step STEPS // 2 (its checkpoint), ``resume_offline`` to STEPS: every tensor of the policy and
+    the optimizers' states as in one run of STEPS steps, and the learning rate where that run's schedule is.
+
+    The rows with a constant learning rate get a linear one (``lin_``), so a schedule that restarted on
+    resume (from the full rate) would show. SB3 checkpoints hold no RNG state (neither torch's, numpy's
+    nor Python's; ``load`` reseeds them with the model's seed), so a resumed run draws other minibatches
+    and noise than the uninterrupted one: the test hands the resumed run the RNG states the uninterrupted
+    run had at the checkpoint's step, and then asks for exact equality; everything else the run needs
+    must come from the checkpoint.
+    """
+    half = STEPS // 2
+    overrides = {}
+    probe = build_row(name, pendulum, pendulum.make_env(), SEED, workdir).model
+    if probe.lr_schedule(1.0) == probe.lr_schedule(0.0):
+        overrides["learning_rate"] = "lin_1e-3"
+
+    def build() -> Built:
+        return build_row(name, pendulum, pendulum.make_env(), SEED, workdir, overrides=overrides)
+
+    # the uninterrupted run, with the same checkpoints (so train() gets the same chunks of gradient steps)
+    straight, at_half = build(), _AtStep(half)
+    train_offline(straight.model, straight.buffer, STEPS, callback=at_half, checkpoint_dir=workdir / f"{name}-straight",
+                  checkpoint_freq=half, progress_bar=False)  # fmt: skip
+    # the interrupted run: Ctrl-C at step `half`, after its checkpoint
+    folder = workdir / f"{name}-interrupted"
+    stopped = build()
+    with pytest.raises(KeyboardInterrupt):
+        train_offline(stopped.model, stopped.buffer, STEPS, callback=_AtStep(half, interrupt=True),
+                      checkpoint_dir=folder, checkpoint_freq=half, progress_bar=False)  # fmt: skip
+    assert latest_checkpoint(folder).name == f"rl_model_{half}_steps.zip"
+    resumed = resume_offline(type(stopped.model), folder, stopped.env, stopped.buffer, STEPS, checkpoint_freq=half,
+                             callback=_SetRng(at_half.rng), progress_bar=False, load_kwargs={"device": "cpu"})  # fmt: skip
+
+    assert resumed.num_timesteps == straight.model.num_timesteps == STEPS
+    assert resumed._n_updates == straight.model._n_updates
+    _assert_same_tensors(_state(resumed), _state(straight.model))
+    ours, theirs = _optimizers(resumed), _optimizers(straight.model)
+    assert ours.keys() == theirs.keys() and ours
+    for key, optimizer in ours.items():
+        _assert_same_tensors(_optimizer_state(optimizer), _optimizer_state(theirs[key]))
+    first = _optimizer_state(next(iter(_optimizers(build().model).values())))["lr0"]
+    assert _optimizer_state(next(iter(ours.values())))["lr0"] < first  # the schedule went on, not from its start
+
+
+def _optimizers(model) -> dict[str, th.optim.Optimizer]:
+    """Every optimizer of the policy, by the name of the module holding it."""
+    return {
+        name: module.optimizer
+        for name, module in model.policy.named_modules()
+        if isinstance(getattr(module, "optimizer", None), th.optim.Optimizer)
+    }
+
+
+def _optimizer_state(optimizer) -> dict[str, th.Tensor]:
+    state = optimizer.state_dict()
+    tensors = {f"{i}.{k}": v for i, s in state["state"].items() for k, v in s.items() if isinstance(v, th.Tensor)}
+    tensors.update({f"lr{g}": th.tensor(group["lr"]) for g, group in enumerate(state["param_groups"])})
+    return tensors
