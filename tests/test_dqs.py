@@ -10,8 +10,10 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
+import sb3_latent.dqs.dqs as dqs_module
 from sb3_latent.data import OfflineData
 from sb3_latent.dqs import DQS, CriticDivergenceError, DiffusionBC, DiffusionPolicy, DiffusionQL
+from sb3_latent.dqs.dqs import dqs_actor_loss
 from sb3_latent.models.diffusion import GaussianDiffusion
 
 TINY = {"net_arch": [32, 32], "critic_net_arch": [32, 32]}
@@ -260,6 +262,92 @@ def test_late_chain_without_the_final_step_gives_the_same_q_gradient(data):
     assert (x0s[0] - x0s[1]).abs().max() <= sigma_0 * eps.abs().max() + 1e-5
     assert (x0s[0] - x0s[1]).abs().max() > 0  # a real step was dropped, not a no-op
     assert th.nn.functional.cosine_similarity(grads[0], grads[1], dim=0) > 0.99
+
+
+# -- the actor loss: L_bc + eta * L_q, L_q normalised by the other critic -----------------------------------
+#: twin-critic values for a batch of 3: Q_0 = (1, 3, -1), Q_1 = (-2, 4, 7)
+Q = th.tensor([[[1.0], [3.0], [-1.0]], [[-2.0], [4.0], [7.0]]])
+#: L_q by hand: -mean(Q_i) / mean|Q_j|; no swap: (i, j) = (0, 1): -1 / (13 / 3); swap: -3 / (5 / 3)
+L_Q = {False: -3.0 / 13.0, True: -9.0 / 5.0}
+
+
+@pytest.mark.parametrize("swap", [False, True])
+@pytest.mark.parametrize("eta", [0.0, 0.3, 2.5])
+def test_actor_loss_by_hand(eta, swap):
+    bc = th.tensor(0.7, requires_grad=True)
+    q = Q.clone().requires_grad_(True)
+    actor_loss, q_loss = dqs_actor_loss(bc, q, eta, swap)
+    assert q_loss.item() == pytest.approx(L_Q[swap], rel=1e-6)
+    assert actor_loss.item() == pytest.approx(0.7 + eta * L_Q[swap], rel=1e-6)
+    actor_loss.backward()
+    assert bc.grad.item() == 1.0
+    i, j = (1, 0) if swap else (0, 1)
+    other_abs_mean = Q[j].abs().mean().item()
+    # d/dQ_i = -eta / (batch * mean|Q_j|); the normaliser is detached: no gradient to Q_j
+    th.testing.assert_close(q.grad[i], th.full((3, 1), -eta / (3 * other_abs_mean)))
+    th.testing.assert_close(q.grad[j], th.zeros(3, 1))
+
+
+def _spy_actor_loss(monkeypatch):
+    """Records (bc_loss, q, eta, swap, actor_loss, q_loss) of every call the train step makes."""
+    calls = []
+
+    def spy(bc_loss, q, eta, swap):
+        actor_loss, q_loss = dqs_actor_loss(bc_loss, q, eta, swap)
+        calls.append((bc_loss.item(), q.detach().clone(), eta, swap, actor_loss.item(), q_loss.item()))
+        return actor_loss, q_loss
+
+    monkeypatch.setattr(dqs_module, "dqs_actor_loss", spy)
+    return calls
+
+
+def _dqs(data, eta):
+    return attach(
+        DQS("DiffusionPolicy", Bandit(), dataset=data, eta=eta, grad_norm=None, n_action_candidates=2,
+            policy_kwargs=TINY, seed=0),
+        data,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("eta", [0.0, 0.5, 4.0])
+def test_train_step_actor_loss_is_bc_plus_eta_times_the_normalised_q_term(data, eta, monkeypatch):
+    calls = _spy_actor_loss(monkeypatch)
+    model = _dqs(data, eta)
+    # numpy's global RNG draws only the critic order in a step (minibatches and noise come from torch)
+    np.random.seed(3)
+    swaps = [np.random.random() >= 0.5 for _ in range(12)]
+    assert set(swaps) == {False, True}
+    np.random.seed(3)
+    model.train(12, batch_size=64)
+    assert [c[3] for c in calls] == swaps and {c[2] for c in calls} == {eta}
+    for bc, q, _, swap, actor_loss, q_loss in calls:
+        i, j = (1, 0) if swap else (0, 1)
+        by_hand = -q[i].mean().item() / q[j].abs().mean().item()
+        assert q_loss == pytest.approx(by_hand, rel=1e-5)
+        assert actor_loss == pytest.approx(bc + eta * by_hand, rel=1e-5, abs=1e-6)
+    logged = model.logger.name_to_value
+    assert logged["train/bc_loss"] == pytest.approx(np.mean([c[0] for c in calls]), rel=1e-5)
+    assert logged["train/actor_q_loss"] == pytest.approx(np.mean([c[5] for c in calls]), rel=1e-5)
+
+
+def test_the_q_term_enters_the_actor_gradient_times_eta(data):
+    """With the same seeds, the actor's first gradient is g_bc + eta * g_q: linear in eta."""
+    grads = {}
+    for eta in (0.0, 1.0, 3.0):
+        model = _dqs(data, eta)
+        step = model.actor.optimizer.step
+
+        def record(*args, eta=eta, model=model, step=step, **kwargs):
+            grads.setdefault(eta, th.cat([p.grad.flatten() for p in model.actor.parameters()]).clone())
+            return step(*args, **kwargs)
+
+        model.actor.optimizer.step = record
+        th.manual_seed(0)
+        np.random.seed(0)
+        model.train(1, batch_size=64)
+    g_q = grads[1.0] - grads[0.0]
+    assert g_q.norm() > 1e-3 * grads[0.0].norm()  # the Q term moves the actor
+    th.testing.assert_close(grads[3.0] - grads[0.0], 3.0 * g_q, rtol=1e-4, atol=1e-6)
 
 
 def test_target_update_defaults_follow_the_variant(data):

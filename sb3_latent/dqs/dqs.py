@@ -38,6 +38,19 @@ from sb3_latent.schedules import LR_DECAYS, make_lr_schedule
 __all__ = ["DQS", "CriticDivergenceError", "DiffusionBC", "DiffusionQL"]
 
 
+def normalized_q_loss(q: th.Tensor, swap: bool) -> th.Tensor:
+    """``L_q = -Q_i.mean() / |Q_j|.mean().detach()`` of twin-critic values ``q`` (shape ``(2, batch, 1)``):
+    (i, j) = (0, 1), or (1, 0) when ``swap``. The denominator only scales: no gradient flows through it."""
+    i, j = (1, 0) if swap else (0, 1)
+    return -q[i].mean() / q[j].abs().mean().detach()
+
+
+def dqs_actor_loss(bc_loss: th.Tensor, q: th.Tensor, eta: float, swap: bool) -> tuple[th.Tensor, th.Tensor]:
+    """The actor loss ``L_bc + eta * L_q`` and ``L_q`` (:func:`normalized_q_loss`)."""
+    q_loss = normalized_q_loss(q, swap)
+    return bc_loss + eta * q_loss, q_loss
+
+
 class DQS(OfflineAlgorithm):
     """Diffusion-Q Synergy (DQS): a DDPM policy trained with L = L_bc + eta * L_q, offline.
 
@@ -392,10 +405,9 @@ class DQS(OfflineAlgorithm):
                 critic.requires_grad_(False)  # gradients to x0 only, not to the critic weights
                 q_new = critic(s, x0)
                 critic.requires_grad_(True)
-                i, j = (0, 1) if np.random.random() < 0.5 else (1, 0)
-                q_loss = -q_new[i].mean() / q_new[j].abs().mean().detach()
+                swap = np.random.random() >= 0.5  # the critic order (i, j) of L_q, random each step
                 # 5. Actor loss.
-                actor_loss = bc_loss + self.eta * q_loss
+                actor_loss, q_loss = dqs_actor_loss(bc_loss, q_new, self.eta, swap)
             actor.optimizer.zero_grad(set_to_none=True)
             actor_loss.backward()
             actor_grad_norm = nn.utils.clip_grad_norm_(actor_params, max_norm)
