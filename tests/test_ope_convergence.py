@@ -180,3 +180,23 @@ def test_early_stop_once_the_value_has_settled(line):
     assert result.value == pytest.approx(line_value([1.0] * 6, 0.99, line), abs=0.3)
     zero = fqe(LinePolicy([1.0] * 6), line, gamma=0.99, n_steps=0, **SMALL)
     assert zero.n_steps == 0 and not zero.converged and zero.curve == [pytest.approx(zero.value)]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="aggregate='min' takes the minimum over members evaluated at different transitions (each member's "
+    "own minibatch rows), not over members at the same s', so the targets sink to the lower clip",
+)
+def test_aggregate_min_is_pessimistic_but_near_the_analytic_value(line):
+    """On the line MDP (the next state follows the action; episodes of mixed lengths), ``aggregate="min"`` at the
+    default budget: below the mean aggregate, above half the analytic value, and the policies in the same order.
+    The members' minimum is biased low by their disagreement; a target that sinks to the lower clip (-10 here,
+    for values of 31 and 49) is not that bias."""
+    policies = [[0.0] * 6, [0, 0, 0, 1, 1, 1]]
+    kwargs = {**SMALL, "gamma": 0.99, "tolerance": 0.0}
+    mean = fqe_batched([LinePolicy(p) for p in policies], line, **kwargs)
+    smallest = fqe_batched([LinePolicy(p) for p in policies], line, aggregate="min", **kwargs)
+    truths = [line_value(p, 0.99, line) for p in policies]
+    for truth, m, s in zip(truths, mean, smallest, strict=True):
+        assert 0.5 * truth < s.value <= m.value + 1e-6, (truth, m.value, s.value)
+    assert (smallest[0].value > smallest[1].value) == (truths[0] > truths[1])
