@@ -257,7 +257,11 @@ def test_every_algorithm_finetunes_in_its_env(case, source, tmp_path):
     assert out.parent == tmp_path / f"finetune-{CASES[case][0]}" and out.name == run.name
     assert summary["n_timesteps"] == 40 == summary["online_transitions"] and summary["gradient_steps"] >= 40
     assert summary["eval_timesteps"] == [0, 40] and summary["offline_return"] is not None
-    assert summary["min_return"] <= summary["final_return"] and summary["min_return"] <= summary["offline_return"]
+    with np.load(out / "evaluations.npz") as ev:
+        returns = ev["results"].mean(axis=1).tolist()  # the offline evaluation (step 0), then the one at step 40
+    assert len(returns) == 2
+    assert summary["offline_return"] == pytest.approx(returns[0]) and summary["final_return"] == pytest.approx(returns[1])
+    assert summary["min_return"] == pytest.approx(min(returns)) and summary["best_return"] == pytest.approx(max(returns))
     assert len(load_online_data(out)) == 40
     loaded = load_run(out, device="cpu")  # a fine-tune run folder loads like a train run folder
     assert type(loaded.model).__name__ == ONLINE_CLASS[case] and loaded.model.num_timesteps == 40

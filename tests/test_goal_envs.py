@@ -60,10 +60,12 @@ def test_plas_and_dqs_train_on_a_maze_and_report_a_success_rate(maze_id, algo, t
     assert main(argv) == 0, capsys.readouterr().err
     (run,) = (tmp_path / "logs" / algo).glob("test-pointmaze-umaze-random-v0_*")
     summary = json.loads((run / "summary.json").read_text())
-    assert isinstance(summary["final_success_rate"], float) and 0.0 <= summary["final_success_rate"] <= 1.0
-    assert 0.0 <= summary["best_success_rate"] <= 1.0
     with np.load(run / "evaluations.npz") as ev:
-        assert ev["successes"].shape == (1, 2)  # one (final) evaluation of 2 episodes
+        successes = ev["successes"]
+    assert successes.shape == (1, 2) and set(np.unique(successes)) <= {0, 1}  # one (final) evaluation of 2 episodes
+    # the rate is the share of the evaluation's episodes that ended in the goal
+    assert isinstance(summary["final_success_rate"], float) and summary["final_success_rate"] == successes[-1].mean()
+    assert summary["best_success_rate"] == successes.mean(axis=1).max()
     assert main(["enjoy", "--algo", algo, "--dataset", maze_id, "-f", logs, "--n-episodes", "1"]) == 0
 
 

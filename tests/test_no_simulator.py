@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from sb3_latent.cli import main
+from sb3_latent.ope.signals import SIGNALS
 from sb3_latent.zoo.runs import load_run
 
 _CVAE = ["cvae_n_timesteps:20", "cvae_hidden_sizes:[16]"]
@@ -43,6 +44,14 @@ def _plant_log(n_episodes: int = 10, length: int = 20, seed: int = 0) -> dict[st
                 rewards=-np.abs(obs[:, 0]), terminations=np.zeros(n, bool), truncations=truncations)  # fmt: skip
 
 
+def ope_best_step(ope: dict) -> int:
+    """The step whose ``select_by`` signal in ``ope.json`` is best (highest, or lowest for an error), by hand; of
+    equal values the earliest (a later step must do better to replace it)."""
+    signal = ope["select_by"]
+    steps, values = [e["timestep"] for e in ope["evaluations"]], [e[signal] for e in ope["evaluations"]]
+    return steps[int(np.argmax(values) if SIGNALS[signal] else np.argmin(values))]
+
+
 @pytest.fixture(scope="module")
 def plant_id(minari_root, tmp_path_factory):
     path = tmp_path_factory.mktemp("logs") / "plant.npz"
@@ -62,11 +71,12 @@ def test_train_without_an_env_evaluates_and_selects_by_ope(plant_id, tmp_path, a
     run = next((tmp_path / algo).iterdir())
     summary = json.loads((run / "summary.json").read_text())
     assert summary["evaluation"] == "ope" and summary["select_by"] == "ope" and summary["final_return"] is None
-    assert np.isfinite(summary["final_ope_fqe_value"]) and summary["ope_best_timestep"] in (20, 40)
+    assert np.isfinite(summary["final_ope_fqe_value"])
     assert np.isfinite(summary["final_ope_action_distance"])
     assert (summary["final_ope_td_error"] is None) == (algo in NO_CRITIC)
     ope = json.loads((run / "ope.json").read_text())
     assert [e["timestep"] for e in ope["evaluations"]] == [20, 40] and ope["best_timestep"] == summary["ope_best_timestep"]
+    assert summary["ope_best_timestep"] == ope_best_step(ope)
     # the held-out episodes are recorded and were not trained on; the OPE-best model is best_model.zip
     split = json.loads((run / "ope_split.json").read_text())
     assert len(split["validation_episodes"]) == 1 and split["n_episodes"] == 10
@@ -100,6 +110,7 @@ def test_checkpoints_of_a_run_without_an_env_are_judged_by_ope(plant_id, tmp_pat
                  "--hyperparams", "batch_size:16"]) == 0  # fmt: skip
     run = next((tmp_path / "bc").iterdir())
     best = json.loads((run / "summary.json").read_text())["ope_best_timestep"]
+    assert best == ope_best_step(json.loads((run / "ope.json").read_text()))
     kept = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert f"rl_model_{best}_steps.zip" in kept  # pruning keeps the OPE-best checkpoint
     capsys.readouterr()

@@ -266,7 +266,10 @@ def test_callback_logs_writes_and_saves_the_ope_best_model(pendulum_id, tmp_path
     with np.load(tmp_path / "ope.npz") as saved:
         assert saved["timesteps"].tolist() == [20, 40] and saved["td_error"].shape == (2,)
     content = json.loads((tmp_path / "ope.json").read_text())
-    assert content["select_by"] == "td_error" and content["best_timestep"] in (20, 40)
+    assert content["select_by"] == "td_error"
+    td_errors = [e["td_error"] for e in content["evaluations"]]
+    assert td_errors[0] != td_errors[1] and content["best_timestep"] == (20 if td_errors[0] < td_errors[1] else 40)
+    assert callback.best_value == min(td_errors)  # the lowest TD error is the best
     assert [len(e["fqe_curve"]) for e in content["evaluations"]] == [2, 2]
     assert (tmp_path / OPE_BEST_MODEL).is_file()
     again = OffPolicyEvalCallback(validation, log_path=tmp_path, select_by="td_error")

@@ -321,17 +321,29 @@ def test_stock_td3_on_raw_actions_leaves_the_support(data, test_obs):
     assert np.median(_distance_to_segment(actions)) > 0.5
 
 
-def test_plain_latent_critic(data, cvae_path):
+def test_plain_latent_critic(data, cvae_path, test_obs):
+    """A critic on (s, z) rather than (s, decode(z)): it learns the data's rewards at the data's latents, and the
+    actor, guided by it, picks the paying cluster B."""
     env = LatentActionWrapper(Bandit(), cvae_path)
     model = TD3(
         LatentTD3Policy,
         env,
+        learning_rate=3e-3,
+        batch_size=100,
         policy_delay=1,
         target_policy_noise=0.0,
         policy_kwargs={"critic_input": "latent", **SMALL},
+        seed=0,
     )
     assert type(model.critic) is ContinuousCritic and model.critic.q_networks[0][0].in_features == 2 + 4
-    train_offline(model, env.latent_buffer(data, device="cpu"), n_gradient_steps=20, progress_bar=False)
+    buffer = env.latent_buffer(data, device="cpu")
+    train_offline(model, buffer, n_gradient_steps=STEPS, progress_bar=False)
+    batch = buffer.sample(1000)
+    with th.no_grad():
+        q = model.critic(batch.observations, batch.actions)[0].squeeze(1)
+    paid = batch.rewards.squeeze(1) > 0.5
+    assert q[paid].mean() > 0.8 and q[~paid].mean().abs() < 0.2  # Q(s, z) = r: every step terminates
+    assert np.linalg.norm(_decoded(env, model, test_obs) - B, axis=1).max() < 0.25
 
 
 @pytest.mark.parametrize("phi", [0.0, 0.1])
