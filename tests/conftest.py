@@ -5,6 +5,9 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
+import signal
+import subprocess
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -154,3 +157,70 @@ def learners(model) -> list[str]:
     if getattr(model.policy, "value", None) is not None:
         names.append("value")
     return names
+
+
+# -- a child `sb3-latent` process that stops itself at a known point, for the kill tests ------------------------
+#: run in the child: ``KILL_POINT=after:<checkpoint file name>`` stops the process once that checkpoint is saved,
+#: ``KILL_POINT=during:<checkpoint file name>`` once its temporary file is written, before the fsync and rename.
+#: Either way the child prints ``KILL_POINT_LINE`` and stops itself (SIGSTOP), so the parent kills it there.
+KILL_POINT_CHILD = """
+import os, signal, sys
+from pathlib import Path
+
+point, name = os.environ["KILL_POINT"].split(":", 1)
+
+def stop(where):
+    print(f"{KILL_POINT_LINE} {where}", flush=True)
+    os.kill(os.getpid(), signal.SIGSTOP)
+
+if point == "after":
+    import sb3_latent.checkpoints as checkpoints
+    real_save = checkpoints.save_model
+    def save_model(model, path, *args, **kwargs):
+        saved = real_save(model, path, *args, **kwargs)
+        if Path(path).name == name:
+            stop(saved)
+        return saved
+    checkpoints.save_model = save_model
+else:
+    real_fsync = os.fsync
+    def fsync(fd):
+        path = os.readlink(f"/proc/self/fd/{fd}")
+        if name in path and path.endswith(".tmp"):
+            stop(path)
+        real_fsync(fd)
+    os.fsync = fsync
+
+from sb3_latent.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+KILL_POINT_LINE = "KILL POINT REACHED"
+
+
+def start_to_kill_point(argv: list[str], env: dict[str, str], kill_point: str) -> subprocess.Popen:
+    """``sb3-latent *argv`` in a child that stops itself at ``kill_point`` (see :data:`KILL_POINT_CHILD`); its
+    stderr goes to its stdout, which :func:`wait_for_kill_point` reads (so neither pipe fills and blocks it)."""
+    code = KILL_POINT_CHILD.replace("{KILL_POINT_LINE}", KILL_POINT_LINE)
+    return subprocess.Popen([sys.executable, "-c", code, *argv], env={**env, "KILL_POINT": kill_point},
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+
+
+def wait_for_kill_point(proc: subprocess.Popen) -> str:
+    """Blocks until the child prints that it stopped at its kill point (no clock); returns where it stopped."""
+    seen = []
+    for line in proc.stdout:
+        if line.startswith(KILL_POINT_LINE):
+            # the line comes just before the child's SIGSTOP: wait until it has stopped, so no signal beats it
+            _, status = os.waitpid(proc.pid, os.WUNTRACED)
+            assert os.WIFSTOPPED(status), f"the child did not stop at its kill point (status {status})"
+            return line[len(KILL_POINT_LINE) :].strip()
+        seen.append(line)
+    proc.wait()
+    raise AssertionError(f"the child ended (exit code {proc.returncode}) before its kill point: {''.join(seen)}")
+
+
+def end_stopped_child(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None:
+    """Sends ``sig`` to a child stopped at its kill point (and SIGCONT, so a signal it handles is handled)."""
+    proc.send_signal(sig)
+    if sig != signal.SIGKILL:
+        proc.send_signal(signal.SIGCONT)

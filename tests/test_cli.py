@@ -8,7 +8,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from typing import ClassVar
 
 import gymnasium as gym
@@ -16,6 +15,7 @@ import numpy as np
 import pytest
 
 from sb3_latent.cli import build_parser, main
+from tests.conftest import end_stopped_child, start_to_kill_point, wait_for_kill_point
 
 TINY = ["--hyperparams", "batch_size:16", "policy_kwargs:dict(net_arch=[16])"]
 
@@ -273,25 +273,18 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues(pendulum_id, tmp_path):
         *TINY,
     ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(
-        [*cmd, "--n-timesteps", "10000000"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
     checkpoints = logs / "bc" / "test-pendulum-random-v0_1" / "checkpoints"
-    deadline = time.time() + 60
-    while not list(checkpoints.glob("*.zip")) and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    # Ctrl-C once the checkpoint at step 500 is written: the child stops itself there and gets SIGINT
+    proc = start_to_kill_point([*cmd[3:], "--n-timesteps", "10000000"], env, "after:rl_model_500_steps.zip")
+    assert wait_for_kill_point(proc) == str(checkpoints / "rl_model_500_steps.zip")
+    end_stopped_child(proc, signal.SIGINT)
+    err, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "checkpoint saved to" in err and "--resume --exp-id 1" in err  # this run, not the latest one
     from sb3_latent.offline import latest_checkpoint
 
     step = int(latest_checkpoint(checkpoints).stem.split("_")[2])
-    assert step >= 500
+    assert step == 500  # the Ctrl-C checkpoint of the interrupted chunk's end, the same step
 
     done = subprocess.run(
         [*cmd, "--n-timesteps", str(step + 100), "--resume"],

@@ -10,7 +10,6 @@ import subprocess
 import sys
 import time
 import zipfile
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,41 +18,15 @@ from stable_baselines3.common.save_util import load_from_zip_file
 from sb3_latent.atomic import atomic_write, save_model
 from sb3_latent.checkpoints import AtomicCheckpointCallback, checkpoints, is_valid_checkpoint, latest_checkpoint
 from sb3_latent.zoo import runs
+from tests.conftest import end_stopped_child, start_to_kill_point, wait_for_kill_point
 
 N, FREQ = 300, 50
 TRAIN = ["--algo", "bc", "--n-timesteps", str(N), "--eval-freq", str(FREQ), "--eval-episodes", "1", "--no-progress",
          "--hyperparams", "batch_size:32", "policy_kwargs:dict(net_arch=[16])"]  # fmt: skip
-#: run in the child: every fsync of a checkpoint's temporary file first marks it and waits to be killed
-SLOW_SAVES = """
-import os, sys, time
-real_fsync = os.fsync
-def fsync(fd):
-    name = os.readlink(f"/proc/self/fd/{fd}")
-    if "rl_model_" in name and name.endswith(".tmp") and "_150_steps" in name:
-        open(os.environ["SAVE_MARKER"], "w").write(name)
-        time.sleep(60)
-    real_fsync(fd)
-os.fsync = fsync
-from sb3_latent.cli import main
-sys.exit(main(sys.argv[1:]))
-"""
-
-
-def _start(args: list[str], env: dict[str, str], code: str | None = None) -> subprocess.Popen:
-    head = [sys.executable, "-c", code] if code else [sys.executable, "-m", "sb3_latent"]
-    return subprocess.Popen([*head, "train", *args], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-
-
-def _wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not path.exists():
-        assert proc.poll() is None, f"the run ended before {path} appeared: {proc.stderr.read()}"
-        assert time.monotonic() < deadline, f"{path} never appeared"
-        time.sleep(0.05)
 
 
 def _kill(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGKILL)
+    end_stopped_child(proc)
     proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
 
@@ -73,14 +46,14 @@ def test_sigkill_after_a_checkpoint_and_during_one_resumes_to_the_same_end(pendu
     args = [*TRAIN, "--dataset", pendulum_id, "-f", str(tmp_path / "logs")]
     run = tmp_path / "logs" / "bc" / "test-pendulum-random-v0_1"
 
-    # 1. killed after the checkpoint at step 100 was written
-    proc = _start(args, child_env)
-    _wait_for(run / "checkpoints" / "rl_model_100_steps.zip", proc)
+    # 1. killed right after the checkpoint at step 100 was written
+    proc = start_to_kill_point(["train", *args], child_env, "after:rl_model_100_steps.zip")
+    assert wait_for_kill_point(proc) == str(run / "checkpoints" / "rl_model_100_steps.zip")
     _kill(proc)
-    # 2. resumed, then killed while writing the checkpoint at step 150
-    marker = tmp_path / "saving"
-    proc = _start([*args, "--resume"], {**child_env, "SAVE_MARKER": str(marker)}, code=SLOW_SAVES)
-    _wait_for(marker, proc)
+    assert [s for s, _ in checkpoints(run / "checkpoints")] == [50, 100]
+    # 2. resumed, then killed while writing the checkpoint at step 150 (its temporary file written, not renamed)
+    proc = start_to_kill_point(["train", *args, "--resume"], child_env, "during:rl_model_150_steps.zip")
+    assert "rl_model_150_steps.zip" in wait_for_kill_point(proc)
     _kill(proc)
     names = sorted(p.name for p in (run / "checkpoints").iterdir())
     assert "rl_model_150_steps.zip" not in names  # only its temporary file, which nothing reads
@@ -89,7 +62,7 @@ def test_sigkill_after_a_checkpoint_and_during_one_resumes_to_the_same_end(pendu
     done = _run([*args, "--resume"], child_env)
     assert done.returncode == 0, done.stderr
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["n_timesteps"] == N and summary["resumed_from"] in (100, 150)
+    assert summary["n_timesteps"] == N and summary["resumed_from"] == 100
     with np.load(run / "evaluations.npz") as ev:
         steps = ev["timesteps"].tolist()
     assert steps == list(range(FREQ, N + 1, FREQ))  # strictly increasing, none duplicated, none missing

@@ -7,10 +7,8 @@ import argparse
 import csv
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +27,7 @@ from sb3_latent.models.cvae import ConditionalVAE
 from sb3_latent.models.normalization import ObsNormalizer
 from sb3_latent.zoo import training
 from sb3_latent.zoo.runs import load_run
+from tests.conftest import end_stopped_child, start_to_kill_point, wait_for_kill_point
 
 MLP = {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"}
 PLAS = {**MLP, "cvae_n_timesteps": 20, "cvae_hidden_sizes": [16, 16]}
@@ -500,20 +499,16 @@ def test_a_sigkilled_finetune_resumes_with_every_collected_transition(source, mi
             "--eval-episodes", "1", "--no-progress"]  # fmt: skip
     env = {**os.environ, "MINARI_DATASETS_PATH": str(minari_root), "OMP_NUM_THREADS": "1"}
     out = tmp_path / "finetune-td3" / run.name
-    proc = subprocess.Popen([sys.executable, "-m", "sb3_latent", *args], env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
-    deadline = time.monotonic() + 120
-    while not (out / "checkpoints" / "rl_model_200_steps.zip").exists():
-        assert proc.poll() is None, proc.stderr.read()
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
+    proc = start_to_kill_point(args, env, "after:rl_model_200_steps.zip")
+    assert wait_for_kill_point(proc) == str(out / "checkpoints" / "rl_model_200_steps.zip")
+    end_stopped_child(proc)
     proc.wait(timeout=30)
+    assert proc.returncode == -9  # SIGKILL
     done = subprocess.run([sys.executable, "-m", "sb3_latent", *args, "--resume"], env=env, capture_output=True,
                           text=True, timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["n_timesteps"] == 500 and summary["resumed_from"] >= 200
+    assert summary["n_timesteps"] == 500 and summary["resumed_from"] == 200
     assert summary["eval_timesteps"] == [0, 100, 200, 300, 400, 500]
     assert len(TransitionJournal(out / "online").read()["rewards"]) == 500 == len(load_online_data(out))
     with open(out / "progress.csv") as f:
