@@ -17,9 +17,14 @@ from typing import Any
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
+from gymnasium import spaces  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from stable_baselines3.common.logger import Logger  # noqa: E402
 
+from sb3_latent.data import OfflineData  # noqa: E402
 from tests import envs  # noqa: E402
 
 torch.set_num_threads(1)
@@ -224,3 +229,112 @@ def end_stopped_child(proc: subprocess.Popen, sig: int = signal.SIGKILL) -> None
     proc.send_signal(sig)
     if sig != signal.SIGKILL:
         proc.send_signal(signal.SIGCONT)
+
+
+# -- shared by several test modules -----------------------------------------------------------------------------
+#: tiny networks and budgets per algorithm kind, so a whole ``sb3-latent train`` run takes a second or two
+ZOO_TINY = {
+    "bc": {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"},
+    "td3": {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"},
+    "sac": {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"},
+    "plas": {
+        "batch_size": 16,
+        "policy_kwargs": "dict(net_arch=[16])",
+        "cvae_n_timesteps": 20,
+        "cvae_hidden_sizes": [16, 16],
+    },
+    # critic_layer_norm off: with 2 threads on a busy 2-core machine torch's CPU layer_norm stalls ~7 ms a call
+    "dqs": {
+        "batch_size": 16,
+        "n_action_candidates": 2,
+        "critic_layer_norm": False,
+        "policy_kwargs": "dict(net_arch=[16, 16], critic_net_arch=[16, 16])",
+    },
+}
+ZOO_TINY["plas_p"] = ZOO_TINY["plas"]
+ZOO_TINY["diffusion_ql"] = ZOO_TINY["diffusion_bc"] = ZOO_TINY["dqs"]
+
+
+class Interrupt(BaseCallback):
+    """A real Ctrl-C (SIGINT to this process) at gradient step ``at``."""
+
+    def __init__(self, at: int):
+        super().__init__()
+        self.at = at
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps == self.at:
+            os.kill(os.getpid(), signal.SIGINT)
+        return True
+
+
+def log_arrays(n=12, obs_dim=3, seed=0, ends=(3, 7)):
+    """n random steps; episodes end at ends[0] (terminated), ends[1] (truncated) and n-1 (terminated)."""
+    rng = np.random.default_rng(seed)
+    term, trunc = np.zeros(n, bool), np.zeros(n, bool)
+    term[[ends[0], n - 1]] = True
+    trunc[ends[1]] = True
+    return dict(
+        observations=rng.normal(size=(n, obs_dim)),
+        actions=rng.uniform(-1, 1, size=(n, 2)),
+        rewards=rng.normal(size=n),
+        terminations=term,
+        truncations=trunc,
+    )
+
+
+# A contextual bandit for the algorithms' updates (tests/test_dqs.py, tests/test_td3bc_iql.py)
+class Bandit(gym.Env):
+    """One-step task: context s in [-1, 1]^2, action in [-2, 2]^2, reward 1 if a1 + a2 > 0."""
+
+    observation_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+    action_space = spaces.Box(-2.0, 2.0, (2,), np.float32)
+
+    def reset(self, seed=None, options=None):
+        super().reset(seed=seed)
+        return self.observation_space.sample(), {}
+
+    def step(self, action):
+        return self.observation_space.sample(), float(np.sum(action) > 0), True, False, {}
+
+
+def bandit_data(n=2000, seed=0):
+    """Half the actions near (+1.2, +1.2) (reward 1), half near (-1.2, -1.2) (reward 0)."""
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
+    good = rng.integers(0, 2, n).astype(bool)
+    actions = (np.where(good[:, None], 1.2, -1.2) + 0.1 * rng.standard_normal((n, 2))).astype(np.float32)
+    return OfflineData.from_arrays(
+        obs,
+        actions,
+        good.astype(np.float32),
+        obs,
+        np.ones(n, bool),
+        np.zeros(n, bool),
+        Bandit.observation_space,
+        Bandit.action_space,
+    )
+
+
+def attach(model, data):
+    """What train_offline does before train(): the buffer and a silent logger."""
+    model.replay_buffer = data.to_replay_buffer(device="cpu")
+    model.set_logger(Logger(None, []))
+    return model
+
+
+def bootstrapped_bandit_data(n=512, seed=1):
+    """The bandit with a successor context and two thirds of the steps not terminal (a third truncated)."""
+    rng = np.random.default_rng(seed)
+    data = bandit_data(n, seed)
+    kind = rng.integers(0, 3, n)  # 0 terminated, 1 truncated, 2 neither
+    return OfflineData.from_arrays(
+        data.observations,
+        data.actions,
+        data.rewards,
+        rng.uniform(-1, 1, (n, 2)).astype(np.float32),
+        kind == 0,
+        kind == 1,
+        Bandit.observation_space,
+        Bandit.action_space,
+    )

@@ -47,7 +47,7 @@ def test_help_lists_every_flag_with_its_default(name, capsys):
             )
 
 
-def test_train_flags_are_the_issue_contract():
+def test_train_flags_are_the_documented_contract():
     flags = {s for a in _subparsers()["train"]._actions for s in a.option_strings}
     assert flags == {
         "-h",

@@ -2,62 +2,20 @@
 
 import copy
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
-from stable_baselines3.common.logger import Logger
 
 import sb3_latent.dqs.dqs as dqs_module
-from sb3_latent.data import OfflineData
 from sb3_latent.dqs import DQS, CriticDivergenceError, DiffusionBC, DiffusionPolicy, DiffusionQL
 from sb3_latent.dqs.dqs import dqs_actor_loss
 from sb3_latent.models.diffusion import GaussianDiffusion
+from tests.conftest import Bandit, attach, bandit_data, bootstrapped_bandit_data
 
 TINY = {"net_arch": [32, 32], "critic_net_arch": [32, 32]}
 
 
-
-
-class Bandit(gym.Env):
-    """One-step task: context s in [-1, 1]^2, action in [-2, 2]^2, reward 1 if a1 + a2 > 0."""
-
-    observation_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
-    action_space = spaces.Box(-2.0, 2.0, (2,), np.float32)
-
-    def reset(self, seed=None, options=None):
-        super().reset(seed=seed)
-        return self.observation_space.sample(), {}
-
-    def step(self, action):
-        return self.observation_space.sample(), float(np.sum(action) > 0), True, False, {}
-
-
-def bandit_data(n=2000, seed=0):
-    """Half the actions near (+1.2, +1.2) (reward 1), half near (-1.2, -1.2) (reward 0)."""
-    rng = np.random.default_rng(seed)
-    obs = rng.uniform(-1, 1, (n, 2)).astype(np.float32)
-    good = rng.integers(0, 2, n).astype(bool)
-    actions = (np.where(good[:, None], 1.2, -1.2) + 0.1 * rng.standard_normal((n, 2))).astype(np.float32)
-    return OfflineData.from_arrays(
-        obs,
-        actions,
-        good.astype(np.float32),
-        obs,
-        np.ones(n, bool),
-        np.zeros(n, bool),
-        Bandit.observation_space,
-        Bandit.action_space,
-    )
-
-
-def attach(model, data):
-    """What train_offline does before train(): the buffer and a silent logger."""
-    model.replay_buffer = data.to_replay_buffer(device="cpu")
-    model.set_logger(Logger(None, []))
-    return model
 
 
 def flat_params(module):
@@ -531,23 +489,6 @@ def test_max_q_backup_runs(data):
     )
     model.train(2, batch_size=16)
     assert np.isfinite(model.logger.name_to_value["train/q_loss"])
-
-
-def bootstrapped_bandit_data(n=512, seed=1):
-    """The bandit with a successor context and two thirds of the steps not terminal (a third truncated)."""
-    rng = np.random.default_rng(seed)
-    data = bandit_data(n, seed)
-    kind = rng.integers(0, 3, n)  # 0 terminated, 1 truncated, 2 neither
-    return OfflineData.from_arrays(
-        data.observations,
-        data.actions,
-        data.rewards,
-        rng.uniform(-1, 1, (n, 2)).astype(np.float32),
-        kind == 0,
-        kind == 1,
-        Bandit.observation_space,
-        Bandit.action_space,
-    )
 
 
 @pytest.mark.parametrize("max_q_backup", [False, True])

@@ -1,4 +1,4 @@
-"""Export (issue 12 item 4): one file per policy, raw observations in, env actions out.
+"""Export: one file per policy, raw observations in, env actions out.
 
 For every algorithm of tests/test_contract.py (and the loaded PLAS agent) the exported graph's
 actions equal ``predict(obs, deterministic=True)`` within 1e-5 on a batch, through onnxruntime and
@@ -34,7 +34,7 @@ BATCH = 7  # not the batch size the graphs are traced with (3)
 SMALL = [32, 32]  # hidden sizes of the small diffusion models built here
 EXTRA = "needs the export extra: pip install 'sb3-latent[export]'"
 FORMATS = ("onnx", "torchscript")
-# torch >= 2.10 marks torch.jit deprecated; the TorchScript format is still what the issue asks for
+# torch >= 2.10 marks torch.jit deprecated; the TorchScript format is still one we export
 pytestmark = pytest.mark.filterwarnings(r"ignore:`torch\.jit\.\w+` is deprecated:DeprecationWarning")
 
 # the contract's module-scoped fixtures: the dataset, its work folder, the trained runs, the loaded PLAS agent

@@ -11,23 +11,9 @@ from gymnasium import spaces
 import sb3_latent
 import sb3_latent.data as sd
 from sb3_latent.data import DatasetError, NoEnvError, SpacesOnlyEnv, from_arrays
+from tests.conftest import log_arrays
 
 BOX = spaces.Box(-1.0, 1.0, (2,), np.float32)
-
-
-def log_arrays(n=12, obs_dim=3, seed=0, ends=(3, 7)):
-    """n random steps; episodes end at ends[0] (terminated), ends[1] (truncated) and n-1 (terminated)."""
-    rng = np.random.default_rng(seed)
-    term, trunc = np.zeros(n, bool), np.zeros(n, bool)
-    term[[ends[0], n - 1]] = True
-    trunc[ends[1]] = True
-    return dict(
-        observations=rng.normal(size=(n, obs_dim)),
-        actions=rng.uniform(-1, 1, size=(n, 2)),
-        rewards=rng.normal(size=n),
-        terminations=term,
-        truncations=trunc,
-    )
 
 
 _log = log_arrays

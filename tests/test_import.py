@@ -15,7 +15,7 @@ import sb3_latent.data as sd
 from sb3_latent.cli import main
 from sb3_latent.data import DatasetError, from_arrays
 from sb3_latent.data.importing import import_log, write_dataset
-from tests.test_from_arrays import log_arrays
+from tests.conftest import log_arrays
 
 FIELDS = ("observations", "actions", "rewards", "terminations", "truncations", "next_observations", "episode_lengths")
 

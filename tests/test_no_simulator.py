@@ -1,6 +1,6 @@
 """From logged arrays to a deployed controller with no simulator: import -> train (--no-env, OPE) -> export.
 
-The whole path of issue 12 through the CLI, as the README's "From logs to a controller" shows it.
+The whole path through the CLI, as the README's "From logs to a controller" shows it.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ from sb3_latent.iql import IQL, advantage_weights, expectile_loss
 from sb3_latent.td3bc import TD3BC
 from sb3_latent.zoo.config import load_config_file
 from tests import test_zoo
-from tests.test_dqs import Bandit, attach, bandit_data, bootstrapped_bandit_data
+from tests.conftest import Bandit, attach, bandit_data, bootstrapped_bandit_data
 
 SMALL = [32, 32]
 

@@ -6,9 +6,7 @@ import contextlib
 import csv
 import functools
 import json
-import os
 import re
-import signal
 import tempfile
 from pathlib import Path
 
@@ -37,31 +35,12 @@ from sb3_latent.zoo.config import (
 )
 from sb3_latent.zoo.keys import PLAS_KEYS
 from sb3_latent.zoo.registry import ALGOS, get_algo
+from tests.conftest import ZOO_TINY as TINY
+from tests.conftest import Interrupt
 
 CONFIG_DIR = config_dirs()[0]
 CONFIG_ALGOS = tuple(ALGOS)  # every registered algorithm has a zoo config
 
-#: tiny networks and budgets per algorithm kind, so a whole run takes a second or two
-TINY = {
-    "bc": {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"},
-    "td3": {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"},
-    "sac": {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"},
-    "plas": {
-        "batch_size": 16,
-        "policy_kwargs": "dict(net_arch=[16])",
-        "cvae_n_timesteps": 20,
-        "cvae_hidden_sizes": [16, 16],
-    },
-    # critic_layer_norm off: with 2 threads on a busy 2-core machine torch's CPU layer_norm stalls ~7 ms a call
-    "dqs": {
-        "batch_size": 16,
-        "n_action_candidates": 2,
-        "critic_layer_norm": False,
-        "policy_kwargs": "dict(net_arch=[16, 16], critic_net_arch=[16, 16])",
-    },
-}
-TINY["plas_p"] = TINY["plas"]
-TINY["diffusion_ql"] = TINY["diffusion_bc"] = TINY["dqs"]
 
 
 def _train(log_folder, algo, dataset, n=20, eval_freq=10, **kwargs):
@@ -334,7 +313,7 @@ def _entries():
             yield algo, key
 
 
-def test_every_algorithm_has_its_config_and_the_issue_datasets():
+def test_every_algorithm_has_its_config_and_the_benchmark_datasets():
     wanted = {
         f"mujoco/{env}/{kind}-v0"
         for env in ("halfcheetah", "hopper", "walker2d")
@@ -743,19 +722,6 @@ def test_callback_key_uses_rl_zoo_syntax(pendulum_id, tmp_path):
 # ----------------------------------------------------------------------------------------------
 # Resume
 # ----------------------------------------------------------------------------------------------
-class Interrupt(BaseCallback):
-    """A real Ctrl-C (SIGINT to this process) at gradient step ``at``."""
-
-    def __init__(self, at: int):
-        super().__init__()
-        self.at = at
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps == self.at:
-            os.kill(os.getpid(), signal.SIGINT)
-        return True
-
-
 @pytest.mark.parametrize("algo", ["bc", "td3", "plas", "dqs"])
 def test_resume_after_ctrl_c_continues_the_step_count(algo, pendulum_id, tmp_path, monkeypatch):
     real = training._extra_callbacks

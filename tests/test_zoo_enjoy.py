@@ -17,7 +17,8 @@ import torch as th
 from sb3_latent.cli import main
 from sb3_latent.finetune.run import finetune_run
 from sb3_latent.zoo import rollout, training
-from tests.test_zoo import TINY, Interrupt
+from tests.conftest import ZOO_TINY as TINY
+from tests.conftest import Interrupt
 
 MLP = {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"}
 #: zoo algorithm -> tiny hyperparameters, one per algorithm of the contract tests
