@@ -174,9 +174,13 @@ from pathlib import Path
 
 point, name = os.environ["KILL_POINT"].split(":", 1)
 
+stopped = []
+
 def stop(where):
-    print(f"{KILL_POINT_LINE} {where}", flush=True)
-    os.kill(os.getpid(), signal.SIGSTOP)
+    if not stopped:  # once: a Ctrl-C checkpoint may rewrite the same file
+        stopped.append(where)
+        print(f"{KILL_POINT_LINE} {where}", flush=True)
+        os.kill(os.getpid(), signal.SIGSTOP)
 
 if point == "after":
     import sb3_latent.checkpoints as checkpoints
