@@ -182,11 +182,6 @@ def test_early_stop_once_the_value_has_settled(line):
     assert zero.n_steps == 0 and not zero.converged and zero.curve == [pytest.approx(zero.value)]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="aggregate='min' takes the minimum over members evaluated at different transitions (each member's "
-    "own minibatch rows), not over members at the same s', so the targets sink to the lower clip",
-)
 def test_aggregate_min_is_pessimistic_but_near_the_analytic_value(line):
     """On the line MDP (the next state follows the action; episodes of mixed lengths), ``aggregate="min"`` at the
     default budget: below the mean aggregate, above half the analytic value, and the policies in the same order.

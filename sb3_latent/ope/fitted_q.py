@@ -35,8 +35,10 @@ The curve of V(s0) at every update is returned, and logged at INFO level.
 Uncertainty. The ``n_critics`` members are an episode bootstrap: member j fits on a resample (with
 replacement) of whole episodes and reads its value at a resample of the episode starts, its own
 target network (``aggregate="mean"``). The interval is ``value +- t_{0.975, n-1} * sd`` of the
-members' values. ``aggregate="min"``: targets and value take the members' minimum (TD3's clipped
-double Q, pessimistic: biased low by their disagreement, compounded by bootstrapping).
+members' values. ``aggregate="min"``: targets and value take the members' minimum at the same
+(s', a') (every member's target network evaluated at each member's minibatch; the bootstrap stays
+in which transitions a member trains on): TD3's clipped double Q, pessimistic, biased low by the
+members' disagreement, compounded by bootstrapping.
 
 Units. Rewards are taken back to the env's units first, ``r = (r_stored - reward_shift) /
 reward_scale`` (``OfflineData.with_rewards`` records both), so the estimate of data with scaled
@@ -278,9 +280,29 @@ class FQE:
         return self.table.gather(1, (u * self.table_lengths[:, None]).long())
 
     def _agg(self, q: th.Tensor, n_policies: int) -> th.Tensor:
-        """(K * n_critics, ...) -> (K, n_critics, ...), the members replaced by their minimum with ``aggregate="min"``."""
+        """(K * n_critics, ...) -> (K, n_critics, ...), the members replaced by their minimum with ``aggregate="min"``.
+
+        Only for values of every member at the same inputs (the same states and actions in each row).
+        """
         q = q.view(n_policies, self.n_critics, *q.shape[1:])
         return q.min(dim=1, keepdim=True).values.expand_as(q) if self.aggregate == "min" else q
+
+    def _target_q(self, target: nn.Module, i: th.Tensor, next_actions: th.Tensor) -> th.Tensor:
+        """(K, n_critics, B) ``Q'(s', a')`` at each member's rows ``i`` (n_critics, B); next_actions (K, S, N, a).
+
+        ``"mean"``: member j's own target network at its rows. ``"min"``: the minimum over every
+        member's target network at member j's rows, the same (s', a') for all of them; the
+        bootstrap then stays in which transitions each member trains on.
+        """
+        k, n = next_actions.shape[0], self.n_critics
+        if self.aggregate != "min":
+            actions = next_actions[:, :, i].transpose(1, 2)  # (K, n_critics, S, B, a)
+            return self._q(target, self.next_obs[i], actions).view(k, n, -1)
+        rows = i.reshape(-1)  # every member's rows, evaluated by every member
+        obs = self.next_obs[rows][None].expand(n, -1, -1)
+        actions = next_actions[:, :, rows][:, None].expand(-1, n, -1, -1, -1)  # (K, n_critics, S, n_critics * B, a)
+        q = self._q(target, obs, actions).view(k, n, n, -1)  # (K, evaluating member, row owner, B)
+        return q.min(dim=1).values
 
     def _scaled(self, policy_fn: PolicyFn, obs: np.ndarray) -> np.ndarray:
         """(S, B, act_dim) draws of ``pi(obs)`` scaled to [-1, 1]: S = ``n_action_samples`` for a stochastic policy, else 1."""
@@ -392,9 +414,8 @@ class FQE:
         for step in range(1, self.n_steps + 1):
             i = self._batch(generator)  # (n_critics, B), the same rows for every policy
             with th.no_grad():
-                next_actions_i = next_actions[:, :, i].transpose(1, 2)  # (K, n_critics, S, B, a)
-                next_q = self._agg(self._q(target, self.next_obs[i], next_actions_i), k)
-                y = (self.rewards[i] + self.gamma * self.not_terminated[i] * next_q.view(k, self.n_critics, -1)).clamp(*self.clip)
+                next_q = self._target_q(target, i, next_actions)  # (K, n_critics, B)
+                y = (self.rewards[i] + self.gamma * self.not_terminated[i] * next_q).clamp(*self.clip)
             q = critic(self.obs[i].repeat(k, 1, 1), self.actions[i].repeat(k, 1, 1)).view(k, self.n_critics, -1)
             per_policy = ((q - y) ** 2).mean(dim=2).sum(dim=1)  # (K,)
             optimizer.zero_grad()
