@@ -45,9 +45,7 @@ FITS = ("all", "train")
 #: signal -> (column in ope_run's rows, orientation): higher oriented value = better checkpoint
 SIGNAL_DEFS: dict[str, tuple[str, str, float]] = {
     "FQE value (fit all)": ("all", "fqe_value", 1.0),
-    "FQE return (fit all)": ("all", "fqe_return", 1.0),
     "FQE value (fit train)": ("train", "fqe_value", 1.0),
-    "FQE return (fit train)": ("train", "fqe_return", 1.0),
     "critic Q(s0)": ("all", "q_initial", 1.0),
     "- TD error": ("all", "td_error", -1.0),
     "- action distance": ("all", "action_distance", -1.0),
@@ -505,7 +503,7 @@ def main() -> None:
     per_job = [{"algo": j["spec"]["algo"], "dataset": j["spec"]["dataset"], "seed": j["spec"]["seed"],
                 "run_dir": j["run_dir"], **j["timings"], "job_s": job_s.get(j["spec"]["logs"])} for j in jobs]  # fmt: skip
     checkpoints = [{k: r.get(k) for k in ("run_dir", "algo", "dataset", "model", "step", "fqe_fit", "fqe_value",
-                                          "fqe_return", "td_error", "q_initial", "action_distance", "eval_score")}
+                                          "fqe_value_low", "fqe_value_high", "fqe_converged", "td_error", "q_initial", "action_distance", "eval_score")}
                    for j in jobs for r in j["rows"]]  # fmt: skip
     (args.out / "ope_validation.json").write_text(json.dumps(
         {"settings": {**vars(args), "workdir": str(args.workdir), "out": str(args.out), "command": command},

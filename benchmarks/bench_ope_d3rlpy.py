@@ -20,8 +20,8 @@ number of gradient steps (``--d3rlpy-steps``, default our Monte-Carlo start + FQ
 is ``d3rlpy.metrics.InitialStateValueEstimationEvaluator`` on the run's validation episodes: the
 mean of ``Q(s0, pi(s0))`` at their initial states, where our FQE value is read too.
 
-Per checkpoint: the true return, our FQE value (discounted) and return (undiscounted head),
-d3rlpy's FQE value. Per run: Spearman of each estimate with the true return, Pearson between the
+Per checkpoint: the true return, our FQE value (discounted, at the episode starts), d3rlpy's FQE
+value. Per run: Spearman of each estimate with the true return, Pearson between the
 two discounted values, regret@1 (true normalized score of the run's best checkpoint minus that of
 the one the estimate picks). Each run is one process (training, then both FQEs), ``--workers`` at a
 time; a finished run is skipped when the script is run again (its rows are kept in ``--workdir``).
@@ -166,7 +166,7 @@ def regret(estimate: np.ndarray, scores: np.ndarray) -> float:
     return float(scores.max() - scores[int(np.argmax(estimate))])
 
 
-ESTIMATES = {"ours_value": "our FQE value", "ours_return": "our FQE return", "d3rlpy_value": "d3rlpy FQE value"}
+ESTIMATES = {"ours_value": "our FQE value", "d3rlpy_value": "d3rlpy FQE value"}
 
 
 def run_table(spec: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
@@ -180,7 +180,7 @@ def run_table(spec: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any
     steps = sorted(s for s in ours if s in d3 and s in true)
     rows = [{"algo": spec["algo"], "seed": spec["seed"], "step": s, "true_return": true[s][0], "true_score": true[s][1],
              "true_score_se": true[s][2], "ours_value": float(ours[s]["fqe_value"]),
-             "ours_return": float(ours[s]["fqe_return"]), "d3rlpy_value": d3[s]["d3rlpy_fqe_value"],
+             "d3rlpy_value": d3[s]["d3rlpy_fqe_value"],
              "d3rlpy_s": d3[s]["d3rlpy_s"]} for s in steps]  # fmt: skip
     col = lambda k: np.array([r[k] for r in rows], dtype=float)  # noqa: E731
     returns, scores = col("true_return"), col("true_score")
@@ -206,38 +206,35 @@ def markdown(rows: list[dict[str, Any]], summaries: list[dict[str, Any]], settin
     lines = ["# Our FQE beside d3rlpy's FQE: the same checkpoints, the same policies' actions", "",
              "```bash", settings["command"], "```", "", settings["description"], "",
              "### Per run: rank correlation with the true return, and regret@1", "",
-             "| run | checkpoints | best (step: score) | Spearman, our FQE value | Spearman, our FQE return | "
+             "| run | checkpoints | best (step: score) | Spearman, our FQE value | "
              "Spearman, d3rlpy FQE value | Spearman, training step | Pearson, our vs d3rlpy value | "
-             "regret@1, our FQE value | regret@1, our FQE return | regret@1, d3rlpy FQE value | "
-             "regret@1, last checkpoint |",
-             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+             "regret@1, our FQE value | regret@1, d3rlpy FQE value | regret@1, last checkpoint |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     for s in summaries:
         lines.append(
             f"| {s['algo']} seed {s['seed']} | {s['n_checkpoints']} | {s['best_step']}: {s['best_score']:.1f} | "
-            f"{_f(s['spearman_ours_value'])} | {_f(s['spearman_ours_return'])} | {_f(s['spearman_d3rlpy_value'])} | "
+            f"{_f(s['spearman_ours_value'])} | {_f(s['spearman_d3rlpy_value'])} | "
             f"{_f(s['spearman_step'])} | {_f(s['pearson_ours_d3rlpy'])} | {_f(s['regret_ours_value'])} | "
-            f"{_f(s['regret_ours_return'])} | {_f(s['regret_d3rlpy_value'])} | {_f(s['regret_step'])} |"
+            f"{_f(s['regret_d3rlpy_value'])} | {_f(s['regret_step'])} |"
         )
     mean = lambda k: float(np.nanmean([s[k] for s in summaries]))  # noqa: E731
     lines.append(
-        f"| **mean over runs** | | | {_f(mean('spearman_ours_value'))} | {_f(mean('spearman_ours_return'))} | "
+        f"| **mean over runs** | | | {_f(mean('spearman_ours_value'))} | "
         f"{_f(mean('spearman_d3rlpy_value'))} | {_f(mean('spearman_step'))} | {_f(mean('pearson_ours_d3rlpy'))} | "
-        f"{_f(mean('regret_ours_value'))} | {_f(mean('regret_ours_return'))} | {_f(mean('regret_d3rlpy_value'))} | "
-        f"{_f(mean('regret_step'))} |"
+        f"{_f(mean('regret_ours_value'))} | {_f(mean('regret_d3rlpy_value'))} | {_f(mean('regret_step'))} |"
     )
     col = lambda k: np.array([r[k] for r in rows], dtype=float)  # noqa: E731
     lines += ["", f"Pooled over all {len(rows)} checkpoints (runs mixed): Spearman with the true return: our FQE value "
-              f"{_f(bench_ope.spearman(col('ours_value'), col('true_return')))}, our FQE return "
-              f"{_f(bench_ope.spearman(col('ours_return'), col('true_return')))}, d3rlpy FQE value "
+              f"{_f(bench_ope.spearman(col('ours_value'), col('true_return')))}, d3rlpy FQE value "
               f"{_f(bench_ope.spearman(col('d3rlpy_value'), col('true_return')))}; Pearson between the two values "
               f"{_f(pearson(col('ours_value'), col('d3rlpy_value')))}.", "",
-              "### Per checkpoint (env reward units; values discounted at gamma 0.99, returns undiscounted)", "",
-              "| run | step | true return | true score (± SE) | our FQE value | our FQE return | d3rlpy FQE value | "
-              "d3rlpy FQE s |", "|---|---:|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
+              "### Per checkpoint (env reward units; values discounted at gamma 0.99, true returns undiscounted)", "",
+              "| run | step | true return | true score (± SE) | our FQE value | d3rlpy FQE value | "
+              "d3rlpy FQE s |", "|---|---:|---:|---:|---:|---:|---:|"]  # fmt: skip
     for r in rows:
         lines.append(
             f"| {r['algo']} seed {r['seed']} | {r['step']} | {r['true_return']:.1f} | {r['true_score']:.1f} ± "
-            f"{r['true_score_se']:.1f} | {r['ours_value']:.1f} | {r['ours_return']:.1f} | {r['d3rlpy_value']:.2f} | "
+            f"{r['true_score_se']:.1f} | {r['ours_value']:.1f} | {r['d3rlpy_value']:.2f} | "
             f"{r['d3rlpy_s']:.0f} |"
         )
     return "\n".join(lines) + "\n"

@@ -83,7 +83,8 @@ def _fake_job(tmp_path: Path, algo: str = "plas", seed: int = 0) -> dict:
              normalized_scores=np.array([[0.5, 1.5], [0.0, 0.0], [2.0, 4.0], [2.0, 2.0]]))  # fmt: skip
     signals = {  # per step
         "fqe_value": [5.0, 6.0, 7.0],  # ranks 1 2 3 against the truth's 1 3 2: rho 0.5, picks step 30
-        "fqe_return": [1.0, 3.0, 2.0],  # the truth's order: rho 1, picks step 20
+        "fqe_value_low": [4.0, 5.0, 6.0],  # its interval: recorded, not a signal
+        "fqe_value_high": [6.0, 7.0, 8.0],
         "td_error": [3.0, 1.0, 2.0],  # oriented -td: the truth's order
         "q_initial": [1.0, float("nan"), 2.0],  # missing at a checkpoint: not judged
         "action_distance": [0.1, 0.2, 0.3],  # oriented: ranks 3 2 1: rho -0.5, picks step 10
@@ -99,7 +100,7 @@ def test_run_metrics_spearman_and_regret_by_hand(bench_ope, tmp_path):
     assert set(metrics) == set(bench_ope.SIGNAL_DEFS) | set(bench_ope.BASELINES)
     expected = {  # signal: (rho, regret = best score 3 - the picked one's, picked step)
         "FQE value (fit all)": (0.5, 1.0, 30),
-        "FQE return (fit all)": (1.0, 0.0, 20),
+        "FQE value (fit train)": (0.5, 1.0, 30),
         "- TD error": (1.0, 0.0, 20),
         "- action distance": (-0.5, 2.0, 10),
         "training step (last checkpoint)": (0.5, 1.0, 30),
@@ -129,10 +130,10 @@ def test_aggregate_and_markdown_tables(bench_ope, tmp_path):
     assert "| FQE value (fit all) | 0.50 ± 0.00 (3) | 1.00 ± 0.00 (3) | 0.50 ± 0.00 (2) | 1.00 ± 0.00 (2) |" in text
     assert "| critic Q(s0) | - | - | - | - |" in text
     # the Spearman table's plas row: every signal but critic Q(s0) (never defined here), then the training step
-    assert ("| plas | me/ds-v0 | 0.50 ± 0.00 (2) | 1.00 ± 0.00 (2) | 0.50 ± 0.00 (2) | 1.00 ± 0.00 (2) | - | "
+    assert ("| plas | me/ds-v0 | 0.50 ± 0.00 (2) | 0.50 ± 0.00 (2) | - | "
             "1.00 ± 0.00 (2) | -0.50 ± 0.00 (2) | 0.50 ± 0.00 (2) |") in text
     # the regret table's: one more column, the random pick
-    assert ("| plas | me/ds-v0 | 1.00 ± 0.00 (2) | 0.00 ± 0.00 (2) | 1.00 ± 0.00 (2) | 0.00 ± 0.00 (2) | - | "
+    assert ("| plas | me/ds-v0 | 1.00 ± 0.00 (2) | 1.00 ± 0.00 (2) | - | "
             "0.00 ± 0.00 (2) | 2.00 ± 0.00 (2) | 1.00 ± 0.00 (2) | 1.00 ± 0.00 (2) |") in text
     assert "| plas | me/ds-v0 | 3.0 | 2.0 | 0.5 |" in text  # the truth: best, best - worst, mean SE
 
