@@ -190,3 +190,19 @@ def test_analyze_cvae_on_a_plas_run_folder(pendulum_id, tmp_path, capsys):
     assert saved["max_latent_action"] == 1.5 and saved["dataset"] == pendulum_id and saved["latent_dim"] == 2
     assert len(saved["recon_ratio"]) == 1 and saved["n_states"] == 50
     assert "| data's own actions |" in capsys.readouterr().out
+
+
+def test_the_warning_reads_box_decodes_above_the_datas_own_floor():
+    """Logged actions lie off the support of nearby states too: the box is judged against that floor."""
+    from types import SimpleNamespace
+
+    from sb3_latent.analysis.cvae_report import cvae_warning
+
+    def report(box: float, data: float) -> SimpleNamespace:
+        support = {"data": {"off_support": data}, "uniform": {"off_support": box}, "corners": {"off_support": box}}
+        return SimpleNamespace(support=support, off_support_share=box, excess_off_support_share=box - data,
+                               mean_recon_ratio=0.4)  # fmt: skip
+
+    assert cvae_warning(report(box=0.11, data=0.12)) is None  # Walker2d medium-expert's figures: no warning
+    text = cvae_warning(report(box=0.30, data=0.12))
+    assert text is not None and "30 % of box decodes" in text and "12 % of the data's own actions" in text

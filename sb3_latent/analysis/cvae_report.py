@@ -81,10 +81,18 @@ class CVAEReport:
         """Share of box decodes (uniform draws or corners, whichever is larger) off the support."""
         return max(self.support["uniform"]["off_support"], self.support["corners"]["off_support"])
 
+    @property
+    def excess_off_support_share(self) -> float:
+        """:attr:`off_support_share` above the data's own actions' share: the floor of the measure, since
+        a behaviour policy's sampled actions lie off the actions of nearby states too (12 % on Walker2d
+        medium-expert, 0 on the one-mode test data)."""
+        return self.off_support_share - self.support["data"]["off_support"]
+
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out.pop("samples")
-        out.update(mean_recon_ratio=self.mean_recon_ratio, off_support_share=self.off_support_share)
+        out.update(mean_recon_ratio=self.mean_recon_ratio, off_support_share=self.off_support_share,
+                   excess_off_support_share=self.excess_off_support_share)
         return out
 
 
@@ -214,14 +222,19 @@ def cvae_warning(report: CVAEReport) -> str | None:
     only misses lie between the modes), 0.14 for the same mixture after 200 steps and 1.00 for a
     posterior-collapsed fit (KL weight 5: every decode is the mixture's mean, between the modes);
     the data's own actions score 0.00. 0.1 separates the fitted mixture from the undertrained one.
+    It is read above the data's own share (:attr:`CVAEReport.excess_off_support_share`): on logged
+    data the behaviour's own sampled actions lie off the support too (12 % on Walker2d
+    medium-expert, where a CVAE's box decodes scored 9-11 %).
     A reconstruction RMSE of 0.8 action stds explains only 1 - 0.8^2 = 36 % of the action's
     variance (the collapsed fit: 1.0).
     """
-    if report.off_support_share > OFF_SUPPORT_SHARE_THRESHOLD:
+    if report.excess_off_support_share > OFF_SUPPORT_SHARE_THRESHOLD:
+        floor = report.support["data"]["off_support"]
         return (
             f"PLAS: the CVAE decodes its latent box outside the data: {100 * report.off_support_share:.0f} % of box "
-            f"decodes lie > {OFF_SUPPORT} action stds from any action of nearby data states (threshold "
-            f"{100 * OFF_SUPPORT_SHARE_THRESHOLD:.0f} %); see `sb3-latent analyze cvae`"
+            f"decodes lie > {OFF_SUPPORT} action stds from any action of nearby data states, against "
+            f"{100 * floor:.0f} % of the data's own actions (threshold: {100 * OFF_SUPPORT_SHARE_THRESHOLD:.0f} points "
+            "more); see `sb3-latent analyze cvae`"
         )
     if report.mean_recon_ratio > RECON_RATIO_THRESHOLD:
         return (
