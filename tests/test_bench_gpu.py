@@ -73,7 +73,9 @@ def test_the_cpu_smoke_run_times_every_row(smoke):
     for (algo, impl, _), (_, _, _, rate, vs_eager, compile_s, minutes, paper, _) in rows.items():
         assert float(rate) > 0, algo
         assert vs_eager == compile_s == "—"  # eager rows: no compile, nothing to compare with
-        assert float(minutes) == pytest.approx(1e6 / float(rate) / 60, rel=0.01, abs=0.5)
+        # the table prints the rate to one decimal: the minutes come from the unrounded rate, so they agree
+        # within that rounding (0.05 steps/s), which is more than 1 % on a loaded machine's slow rows
+        assert float(minutes) == pytest.approx(1e6 / float(rate) / 60, rel=max(0.01, 0.051 / float(rate)), abs=0.5)
         assert paper == (str(PAPER[algo]) if impl == "ours" and algo in PAPER else "—")
 
 
