@@ -51,6 +51,25 @@ def dqs_actor_loss(bc_loss: th.Tensor, q: th.Tensor, eta: float, swap: bool) -> 
     return bc_loss + eta * q_loss, q_loss
 
 
+def _default_env(env: GymEnv | str | None, dataset: OfflineData | None, setup_model: bool) -> GymEnv | str | None:
+    """The env, else the dataset's; SB3's load (``setup_model`` False) passes neither."""
+    if env is not None or not setup_model:
+        return env
+    if dataset is None:
+        raise ValueError("DQS needs an env with the dataset's spaces (or a dataset to make it from).")
+    return dataset.make_env()
+
+
+def _diffusion_policy_kwargs(policy_kwargs: dict[str, Any], weight_decay: float, **settings: Any) -> dict[str, Any]:
+    """A copy of ``policy_kwargs`` (the caller's dict is not changed) with the policy's construction arguments,
+    so that save/load rebuilds the same nets, and AdamW's ``weight_decay`` unless its optimizer_kwargs set one."""
+    out = {**policy_kwargs, **settings}
+    optimizer_kwargs = dict(out.get("optimizer_kwargs") or {})
+    optimizer_kwargs.setdefault("weight_decay", weight_decay)
+    out["optimizer_kwargs"] = optimizer_kwargs
+    return out
+
+
 class DQS(OfflineAlgorithm):
     """Diffusion-Q Synergy (DQS): a DDPM policy trained with L = L_bc + eta * L_q, offline.
 
@@ -196,61 +215,29 @@ class DQS(OfflineAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        if env is None and _init_setup_model:
-            if dataset is None:
-                raise ValueError("DQS needs an env with the dataset's spaces (or a dataset to make it from).")
-            env = dataset.make_env()
+        env = _default_env(env, dataset, _init_setup_model)
         super().__init__(
-            policy,
-            env,
-            learning_rate,
-            batch_size=batch_size,
-            tau=tau,
-            gamma=gamma,
-            policy_kwargs=policy_kwargs,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            support_multi_env=True,
-        )
+            policy, env, learning_rate, batch_size=batch_size, tau=tau, gamma=gamma, policy_kwargs=policy_kwargs,
+            tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed, support_multi_env=True,
+        )  # fmt: skip
         self.check_arguments(
             q_guidance=q_guidance, target_update=target_update, lr_decay=lr_decay, schedule=schedule,
             candidate_selection=candidate_selection, reward_scale=reward_scale, late_fraction=late_fraction,
             n_diffusion_steps=n_diffusion_steps,
         )  # fmt: skip
-        target_update = resolve_target_update(q_guidance, target_update)
-        self.critic_learning_rate = critic_learning_rate
-        self.lr_decay = lr_decay
-        self.eta = eta
-        self.q_guidance = q_guidance
-        self.late_fraction = late_fraction
-        self.late_final_step = late_final_step
-        self.max_q_backup = max_q_backup
-        self.n_backup_samples = n_backup_samples
-        self.grad_norm = grad_norm
+        self.critic_learning_rate, self.lr_decay, self.eta = critic_learning_rate, lr_decay, eta
+        self.q_guidance, self.late_fraction, self.late_final_step = q_guidance, late_fraction, late_final_step
+        self.max_q_backup, self.n_backup_samples, self.grad_norm = max_q_backup, n_backup_samples, grad_norm
         self.ema_decay, self.ema_start, self.ema_interval = ema_decay, ema_start, ema_interval
-        self.target_update = target_update
+        self.target_update = resolve_target_update(q_guidance, target_update)
         self.normalize_observations = normalize_observations
-        self.reward_scale = reward_scale
-        self.reward_shift = reward_shift
-        self.q_divergence_bound = q_divergence_bound
-        # Policy construction arguments live in policy_kwargs, so save/load rebuilds the same nets
-        # (a copy: the caller's dict is not changed)
-        self.policy_kwargs = dict(self.policy_kwargs)
-        self.policy_kwargs.update(
-            n_diffusion_steps=n_diffusion_steps,
-            schedule=schedule,
-            n_action_candidates=n_action_candidates,
-            candidate_selection=candidate_selection,
-            selection_temperature=selection_temperature,
-            action_noise_scale=action_noise_scale,
-            act_with_ema=act_with_ema,
-            critic_layer_norm=critic_layer_norm,
-        )
-        optimizer_kwargs = dict(self.policy_kwargs.get("optimizer_kwargs") or {})
-        optimizer_kwargs.setdefault("weight_decay", weight_decay)
-        self.policy_kwargs["optimizer_kwargs"] = optimizer_kwargs
+        self.reward_scale, self.reward_shift, self.q_divergence_bound = reward_scale, reward_shift, q_divergence_bound
+        self.policy_kwargs = _diffusion_policy_kwargs(
+            self.policy_kwargs, weight_decay, n_diffusion_steps=n_diffusion_steps, schedule=schedule,
+            n_action_candidates=n_action_candidates, candidate_selection=candidate_selection,
+            selection_temperature=selection_temperature, action_noise_scale=action_noise_scale,
+            act_with_ema=act_with_ema, critic_layer_norm=critic_layer_norm,
+        )  # fmt: skip
         # Resolved from the dataset by set_dataset(); saved with the model.
         self.reward_scale_: float = float(reward_scale) if reward_scale != "auto" else 1.0
         self.q_bound_: float = float(q_divergence_bound) if q_divergence_bound is not None else math.inf
@@ -348,80 +335,98 @@ class DQS(OfflineAlgorithm):
         update_learning_rate(self.actor.optimizer, self.lr_schedule(progress))
         update_learning_rate(self.critic.optimizer, self.critic_lr_schedule(progress))
 
-    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
-        """``gradient_steps`` updates 1-6 of the class docstring, each on ``batch_size`` sampled transitions."""
+    def _next_q(self, s_next: th.Tensor, action_dim: int) -> th.Tensor:
+        """min_i Q'_i(s', a') with a' drawn by the EMA denoiser (full chain); with ``max_q_backup``, the max over
+        ``n_backup_samples`` draws per critic before the min over critics."""
+        if not self.max_q_backup:
+            return self.critic_target.q_min(s_next, self.diffusion.sample(self.ema_actor, s_next))
+        k = self.n_backup_samples
+        a_next = self.diffusion.sample(self.ema_actor, s_next, n_candidates=k).reshape(-1, action_dim)
+        q_next = self.critic_target(s_next.repeat_interleave(k, dim=0), a_next)
+        return q_next.view(-1, s_next.shape[0], k).amax(dim=2).amin(dim=0)[:, None]
+
+    def _critic_step(
+        self, s: th.Tensor, a: th.Tensor, r: th.Tensor, s_next: th.Tensor, dones: th.Tensor,
+        params: list[nn.Parameter], max_norm: float,
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:  # fmt: skip
+        """Steps 1-2: the target y, the loss sum_i ||Q_i(s, a) - y||^2 and its Adam step; (loss, grad norm, Q(s, a))."""
+        with th.no_grad():
+            y = r + (1.0 - dones) * self.gamma * self._next_q(s_next, a.shape[1])
+        q = self.critic(s, a)
+        critic_loss = (q - y).pow(2).mean(dim=(1, 2)).sum()
+        self.critic.optimizer.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
+        self.critic.optimizer.step()
+        return critic_loss, grad_norm, q.detach()
+
+    def _actor_step(
+        self, s: th.Tensor, a: th.Tensor, params: list[nn.Parameter], max_norm: float
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Steps 3-5: L_bc, L_q and the AdamW step on L_bc + eta * L_q; (L_bc, L_q (0 without a Q term), grad norm)."""
+        # 3. Behaviour cloning: the noise-prediction loss on dataset actions.
+        bc_loss = self.diffusion.bc_loss(self.actor, a, s)
+        actor_loss, q_loss = bc_loss, th.zeros_like(bc_loss.detach())
+        if self.q_guidance != "none":
+            # 4. Q-guided term, normalised by the other critic's |Q| (random order each step).
+            x0 = self._q_guided_action(s, a)
+            self.critic.requires_grad_(False)  # gradients to x0 only, not to the critic weights
+            q_new = self.critic(s, x0)
+            self.critic.requires_grad_(True)
+            swap = np.random.random() >= 0.5  # the critic order (i, j) of L_q, random each step
+            # 5. Actor loss.
+            actor_loss, q_loss = dqs_actor_loss(bc_loss, q_new, self.eta, swap)
+        self.actor.optimizer.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
+        self.actor.optimizer.step()
+        return bc_loss, q_loss, grad_norm
+
+    def _update_copies(self, step: int, actor_params: list[nn.Parameter], critic_params: list[nn.Parameter]) -> None:
+        """Step 6: the EMA denoiser, then the critic targets."""
+        if step % self.ema_interval == 0 and step >= self.ema_start:
+            th._foreach_lerp_(list(self.ema_actor.parameters()), actor_params, 1.0 - self.ema_decay)
+        if not self.trains_critic:
+            return
+        if self.target_update == "polyak":
+            th._foreach_lerp_(list(self.critic_target.parameters()), critic_params, self.tau)
+        elif step % self.ema_interval == 0:
+            # The DQS code's update, as written: Q' <- 0.995 Q + 0.005 Q'.
+            th._foreach_lerp_(list(self.critic_target.parameters()), critic_params, 0.995)
+
+    def _check_ready(self) -> None:
         if not self.data_stats_set_ and (self.normalize_observations or self.reward_scale == "auto"):
             raise RuntimeError(
                 "DQS needs the dataset's observation statistics and reward scale: pass dataset= to the "
                 "constructor, call model.set_dataset(data), or use model.learn(...)."
             )
         assert self.replay_buffer is not None, "No data: call model.learn() or sb3_latent.train_offline()"
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """``gradient_steps`` updates 1-6 of the class docstring, each on ``batch_size`` sampled transitions."""
+        self._check_ready()
         self.policy.set_training_mode(True)
-        actor, ema_actor, critic, critic_target = self.actor, self.ema_actor, self.critic, self.critic_target
-        diffusion, normalize = self.diffusion, self.policy.obs_normalizer
+        normalize = self.policy.obs_normalizer
         max_norm = self.grad_norm if self.grad_norm is not None and self.grad_norm > 0 else math.inf
-        critic_params, actor_params = list(critic.parameters()), list(actor.parameters())
-        target_params, ema_params = list(critic_target.parameters()), list(ema_actor.parameters())
+        critic_params, actor_params = list(self.critic.parameters()), list(self.actor.parameters())
         # Sums over the call, kept on the device: one host sync per train() call, not per step.
         sums = th.zeros(6, device=self.device)
         zero = max_abs_q = th.zeros((), device=self.device)
 
         for step_in_call in range(gradient_steps):
-            step = self._n_updates
             self._set_learning_rates(step_in_call)
             batch = self.replay_buffer.sample(batch_size)
             s, s_next = normalize(batch.observations), normalize(batch.next_observations)
             a = batch.actions
             r = batch.rewards * self.reward_scale_ + self.reward_shift
 
-            critic_loss = critic_grad_norm = q_mean = q_loss = zero
+            critic_loss = critic_grad_norm = q_mean = zero
             if self.trains_critic:
-                # 1. Critic target from the EMA policy at s'.
-                with th.no_grad():
-                    if self.max_q_backup:
-                        k = self.n_backup_samples
-                        a_next = diffusion.sample(ema_actor, s_next, n_candidates=k).reshape(-1, a.shape[1])
-                        q_next = critic_target(s_next.repeat_interleave(k, dim=0), a_next)
-                        q_next = q_next.view(-1, s.shape[0], k).amax(dim=2).amin(dim=0)[:, None]
-                    else:
-                        q_next = critic_target.q_min(s_next, diffusion.sample(ema_actor, s_next))
-                    y = r + (1.0 - batch.dones) * self.gamma * q_next
-                # 2. Critic loss: sum_i ||Q_i(s, a) - y||^2.
-                q = critic(s, a)
-                critic_loss = (q - y).pow(2).mean(dim=(1, 2)).sum()
-                critic.optimizer.zero_grad(set_to_none=True)
-                critic_loss.backward()
-                critic_grad_norm = nn.utils.clip_grad_norm_(critic_params, max_norm)
-                critic.optimizer.step()
-                q_mean = q.detach().mean()
-                max_abs_q = th.maximum(max_abs_q, q.detach().abs().amax())
-
-            # 3. Behaviour cloning: the noise-prediction loss on dataset actions.
-            bc_loss = diffusion.bc_loss(actor, a, s)
-            # 4. Q-guided term, normalised by the other critic's |Q| (random order each step).
-            actor_loss = bc_loss
-            if self.q_guidance != "none":
-                x0 = self._q_guided_action(s, a)
-                critic.requires_grad_(False)  # gradients to x0 only, not to the critic weights
-                q_new = critic(s, x0)
-                critic.requires_grad_(True)
-                swap = np.random.random() >= 0.5  # the critic order (i, j) of L_q, random each step
-                # 5. Actor loss.
-                actor_loss, q_loss = dqs_actor_loss(bc_loss, q_new, self.eta, swap)
-            actor.optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            actor_grad_norm = nn.utils.clip_grad_norm_(actor_params, max_norm)
-            actor.optimizer.step()
-
-            # 6. EMA denoiser and critic targets.
-            if step % self.ema_interval == 0 and step >= self.ema_start:
-                th._foreach_lerp_(ema_params, actor_params, 1.0 - self.ema_decay)
-            if self.trains_critic:
-                if self.target_update == "polyak":
-                    th._foreach_lerp_(target_params, critic_params, self.tau)
-                elif step % self.ema_interval == 0:
-                    # The DQS code's update, as written: Q' <- 0.995 Q + 0.005 Q'.
-                    th._foreach_lerp_(target_params, critic_params, 0.995)
+                dones = batch.dones
+                critic_loss, critic_grad_norm, q = self._critic_step(s, a, r, s_next, dones, critic_params, max_norm)
+                q_mean, max_abs_q = q.mean(), th.maximum(max_abs_q, q.abs().amax())
+            bc_loss, q_loss, actor_grad_norm = self._actor_step(s, a, actor_params, max_norm)
+            self._update_copies(self._n_updates, actor_params, critic_params)
 
             with th.no_grad():
                 sums += th.stack([bc_loss, critic_loss, q_loss, q_mean, actor_grad_norm, critic_grad_norm])
