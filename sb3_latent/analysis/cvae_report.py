@@ -109,6 +109,67 @@ def _chunked(fn: Any, *tensors: th.Tensor, size: int = 16_384) -> th.Tensor:
     return th.cat([fn(*(t[i : i + size] for t in tensors)) for i in range(0, tensors[0].shape[0], size)])
 
 
+def _split(n: int, n_states: int, n_samples: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Disjoint rows: the held-out query states (at most half the data), then the measured set."""
+    if n < 4:
+        raise ValueError(f"a CVAE report needs at least 4 transitions, got {n}")
+    order = rng.permutation(n)
+    m = min(n_states, n // 2)
+    return order[:m], order[m : m + n_samples]
+
+
+def _fit_measures(cvae: ConditionalVAE, obs: th.Tensor, act: th.Tensor, b: float) -> dict[str, th.Tensor]:
+    """Reconstruction RMSE from the clipped encoder means (the latents the stock critic learns on), KL per
+    latent dimension in nats, the variance of each encoder mean over the data, and the means themselves."""
+    mean, sigma = _chunked(lambda o, a: th.cat(cvae.encode(o, a), 1), obs, act).split(cvae.latent_dim, 1)
+    recon = _chunked(cvae.decode, obs, mean.clamp(-b, b))
+    rmse = (recon - act).pow(2).mean(0).sqrt()
+    kl = 0.5 * (mean.pow(2) + sigma.pow(2) - 1 - 2 * sigma.log()).mean(0)
+    return {"mean": mean, "rmse": rmse, "kl": kl, "mu_var": mean.var(0)}
+
+
+def _box_decodes(
+    cvae: ConditionalVAE, obs: th.Tensor, act: th.Tensor, q_obs: th.Tensor, q_act: th.Tensor, b: float,
+    n_draws: int, k_neighbours: int, seed: int,
+) -> tuple[dict[str, th.Tensor], th.Tensor]:  # fmt: skip
+    """Support distances at the query states of the data's own actions, uniform box draws, corners and
+    re-encoded draws (name -> (m * d,)), and the re-encoding's drift, both in action stds."""
+    m, latent_dim = len(q_obs), cvae.latent_dim
+    spread = float(act.std(0).clamp_min(1e-6).pow(2).mean().sqrt())
+    # the nearest action among the k nearest measured states, in z-scored observations
+    o_mean, o_std = obs.mean(0), obs.std(0).clamp_min(1e-6)
+    ref_z = (obs - o_mean) / o_std
+    k = min(k_neighbours, len(obs))
+    neighbours = _chunked(lambda x: th.cdist((x - o_mean) / o_std, ref_z).topk(k, largest=False).indices, q_obs)
+    neighbour_actions = act[neighbours]  # (m, k, act_dim)
+
+    def support(decoded: th.Tensor) -> th.Tensor:
+        """(m, d, act_dim) decodes at the query states -> (m * d,) support distances."""
+        d = th.cdist(decoded, neighbour_actions).min(-1).values
+        return (d / math.sqrt(act.shape[1]) / spread).flatten()
+
+    def decode(z: th.Tensor) -> th.Tensor:
+        """(m, d, L) latents -> (m, d, act_dim) decodes at the query states."""
+        d = z.shape[1]
+        flat_obs = q_obs.repeat_interleave(d, 0)
+        return cvae.decode(flat_obs, z.reshape(m * d, -1)).reshape(m, d, -1)
+
+    gen = th.Generator(device="cpu").manual_seed(seed)
+    uniform = ((th.rand(m, n_draws, latent_dim, generator=gen) * 2 - 1) * b).to(act.device)
+    corners = ((th.randint(0, 2, (m, n_draws, latent_dim), generator=gen) * 2 - 1) * b).float().to(act.device)
+    decoded = decode(uniform)
+    flat_obs = q_obs.repeat_interleave(n_draws, 0)
+    z_again = cvae.encode_mean(flat_obs, decoded.reshape(m * n_draws, -1)).clamp(-b, b)
+    reencoded = decode(z_again.reshape(m, n_draws, -1))
+    distances = {
+        "data": support(q_act[:, None]),
+        "uniform": support(decoded),
+        "corners": support(decode(corners)),
+        "reencoded": support(reencoded),
+    }
+    return distances, (reencoded - decoded).pow(2).mean(-1).sqrt().mean() / spread
+
+
 @th.no_grad()
 def cvae_report(
     cvae: ConditionalVAE,
@@ -130,71 +191,24 @@ def cvae_report(
     :param k_neighbours: Data states searched for the nearest action of each decode.
     """
     device = next(cvae.parameters()).device
-    rng = np.random.default_rng(seed)
     obs_all = np.asarray(observations, dtype=np.float32).reshape(len(observations), -1)
     act_all = np.asarray(actions, dtype=np.float32).reshape(len(actions), -1)
-    n = len(obs_all)
-    if n < 4:
-        raise ValueError(f"a CVAE report needs at least 4 transitions, got {n}")
-    order = rng.permutation(n)
-    m = min(n_states, n // 2)
-    query, ref = order[:m], order[m : m + n_samples]
+    query, ref = _split(len(obs_all), n_states, n_samples, np.random.default_rng(seed))
+    obs, act = th.as_tensor(obs_all[ref], device=device), th.as_tensor(act_all[ref], device=device)
+    q_obs, q_act = th.as_tensor(obs_all[query], device=device), th.as_tensor(act_all[query], device=device)
+    b, std = float(max_latent_action), act.std(0).clamp_min(1e-6)
 
-    obs = th.as_tensor(obs_all[ref], device=device)
-    act = th.as_tensor(act_all[ref], device=device)
-    b, latent_dim = float(max_latent_action), cvae.latent_dim
-    std = act.std(0).clamp_min(1e-6)
-    spread = float(std.pow(2).mean().sqrt())
+    fit = _fit_measures(cvae, obs, act, b)
+    distances, drift = _box_decodes(cvae, obs, act, q_obs, q_act, b, n_draws, k_neighbours, seed)
 
-    # Reconstruction, KL, encoder means
-    mean, sigma = _chunked(lambda o, a: th.cat(cvae.encode(o, a), 1), obs, act).split(latent_dim, 1)
-    recon = _chunked(cvae.decode, obs, mean.clamp(-b, b))
-    rmse = (recon - act).pow(2).mean(0).sqrt()
-    kl = 0.5 * (mean.pow(2) + sigma.pow(2) - 1 - 2 * sigma.log()).mean(0)
-    mu_var = mean.var(0)
-
-    # Support distance: nearest action among the k nearest neighbour-set states (z-scored)
-    o_mean, o_std = obs.mean(0), obs.std(0).clamp_min(1e-6)
-    ref_z = (obs - o_mean) / o_std
-    q_obs = th.as_tensor(obs_all[query], device=device)
-    q_act = th.as_tensor(act_all[query], device=device)
-    k = min(k_neighbours, len(ref))
-    neighbours = _chunked(lambda x: th.cdist((x - o_mean) / o_std, ref_z).topk(k, largest=False).indices, q_obs)
-    neighbour_actions = act[neighbours]  # (m, k, act_dim)
-
-    def support(decoded: th.Tensor) -> th.Tensor:
-        """(m, d, act_dim) decodes at the query states -> (m * d,) support distances."""
-        d = th.cdist(decoded, neighbour_actions).min(-1).values
-        return (d / math.sqrt(act.shape[1]) / spread).flatten()
-
-    def decode(z: th.Tensor) -> th.Tensor:
-        """(m, d, L) latents -> (m, d, act_dim) decodes at the query states."""
-        d = z.shape[1]
-        flat_obs = q_obs.repeat_interleave(d, 0)
-        return cvae.decode(flat_obs, z.reshape(m * d, -1)).reshape(m, d, -1)
-
-    gen = th.Generator(device="cpu").manual_seed(seed)
-    uniform = ((th.rand(m, n_draws, latent_dim, generator=gen) * 2 - 1) * b).to(device)
-    corners = ((th.randint(0, 2, (m, n_draws, latent_dim), generator=gen) * 2 - 1) * b).float().to(device)
-    decoded = decode(uniform)
-    flat_obs = q_obs.repeat_interleave(n_draws, 0)
-    z_again = cvae.encode_mean(flat_obs, decoded.reshape(m * n_draws, -1)).clamp(-b, b)
-    reencoded = decode(z_again.reshape(m, n_draws, -1))
-    distances = {
-        "data": support(q_act[:, None]),
-        "uniform": support(decoded),
-        "corners": support(decode(corners)),
-        "reencoded": support(reencoded),
-    }
-    drift = (reencoded - decoded).pow(2).mean(-1).sqrt().mean() / spread
-
+    mean, rmse, kl, mu_var = fit["mean"], fit["rmse"], fit["kl"], fit["mu_var"]
     beyond = mean.abs() > b
     samples = {name: d.cpu().numpy() for name, d in distances.items()}
     samples["abs_mu_over_bound"] = (mean.abs() / b).flatten().cpu().numpy()
     return CVAEReport(
         n_samples=len(ref),
-        n_states=m,
-        latent_dim=latent_dim,
+        n_states=len(query),
+        latent_dim=cvae.latent_dim,
         max_latent_action=b,
         action_std=std.tolist(),
         recon_rmse=rmse.tolist(),
