@@ -54,7 +54,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -361,6 +361,110 @@ class FQE:
         return left <= self.tolerance * (self.value_high - self.value_low)
 
     # -- the fit --------------------------------------------------------------------------------------
+    def _draws(self, policy_fns: Sequence[PolicyFn], obs0: np.ndarray) -> tuple[th.Tensor, th.Tensor]:
+        """pi(s') (K, S, N, a) and pi(s0) (K, n_critics, S, M, a), once per fit: a deterministic policy's one draw
+        is repeated to the stochastic ones' S."""
+        next_obs = self.next_obs.cpu().numpy()
+        draws = [(self._scaled(fn, next_obs), self._scaled(fn, obs0)) for fn in policy_fns]
+        n_samples = max(d[0].shape[0] for d in draws)
+        rep = lambda x: np.concatenate([x] * (n_samples // x.shape[0]))  # noqa: E731
+        next_actions = th.as_tensor(np.stack([rep(d[0]) for d in draws]), device=self.device)
+        actions0 = th.as_tensor(np.stack([rep(d[1]) for d in draws]), device=self.device)
+        return next_actions, actions0[:, None].expand(-1, self.n_critics, -1, -1, -1)
+
+    def _start_weights(self, n_initial: int, own_starts: bool) -> th.Tensor:
+        """(n_critics, M) each member's weights on the initial states: its resample of the fit's own episodes,
+        or of the given states (uniform without the bootstrap)."""
+        if own_starts:
+            counts = _episode_bootstrap(self.data.episode_lengths, self.n_critics, self.seed)
+        else:
+            counts = _episode_bootstrap(np.ones(n_initial, int), self.n_critics, self.seed + 7)
+        if not self.bootstrap:
+            counts = np.ones_like(counts)
+        return th.as_tensor(counts / counts.sum(axis=1, keepdims=True), dtype=th.float32, device=self.device)
+
+    def _networks(self, k: int) -> tuple[FQECritic, FQECritic]:
+        """K policies' critics, each member from the shared start, and their frozen target copy."""
+        start = self.start()
+        critic = self._critic(k).to(self.device)
+        critic.load_state_dict({n: v.repeat(k, *([1] * (v.dim() - 1))) if n.startswith("layers") else v for n, v in start.items()})
+        target = self._critic(k).to(self.device).requires_grad_(False)
+        target.load_state_dict(critic.state_dict())
+        return critic, target
+
+    def _values(self, critic: nn.Module, obs0: th.Tensor, actions0: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """(K, n_critics + 1): each member's value at its resample of the states, then the aggregate's mean over all of them."""
+        k = actions0.shape[0]
+        with th.no_grad():
+            q = self._q(critic, obs0, actions0).clamp(*self.clip).view(k, self.n_critics, -1)  # (K, n_critics, M)
+        members = (q * weights[None]).sum(dim=2)
+        point = self._agg(q.view(k * self.n_critics, -1), k).mean(dim=1).mean(dim=1)
+        return th.cat([members, point[:, None]], dim=1)
+
+    def _td_step(
+        self, critic: nn.Module, target: nn.Module, optimizer: th.optim.Optimizer, i: th.Tensor, next_actions: th.Tensor
+    ) -> th.Tensor:
+        """One Adam step on every policy's loss sum_j ||Q_j(s, a) - clip(r + gamma (1 - d) Q'(s', pi(s')))||^2 at the
+        members' rows ``i`` (the same rows for every policy); the (K,) losses."""
+        k = next_actions.shape[0]
+        with th.no_grad():
+            next_q = self._target_q(target, i, next_actions)  # (K, n_critics, B)
+            y = (self.rewards[i] + self.gamma * self.not_terminated[i] * next_q).clamp(*self.clip)
+        q = critic(self.obs[i].repeat(k, 1, 1), self.actions[i].repeat(k, 1, 1)).view(k, self.n_critics, -1)
+        per_policy = ((q - y) ** 2).mean(dim=2).sum(dim=1)  # (K,)
+        optimizer.zero_grad()
+        per_policy.sum().backward()
+        optimizer.step()
+        return per_policy.detach()
+
+    def _curve(self, curves: list[th.Tensor]) -> np.ndarray:
+        """(T, K) the aggregate's V(s0) in env units, one row per target update (and the start)."""
+        return th.stack(curves)[:, :, -1].cpu().numpy() * self.reward_unit / (1 - self.gamma)
+
+    def _regress(
+        self, critic: nn.Module, target: nn.Module, next_actions: th.Tensor, values: Callable[[], th.Tensor]
+    ) -> tuple[list[th.Tensor], list[int], list[th.Tensor], list[float]]:
+        """TD steps with a hard target update every ``target_update_interval``; a policy stops once its value has
+        settled, or at the budget. The values at each target update, and per policy its stopping step, values, loss."""
+        k = next_actions.shape[0]
+        optimizer = th.optim.Adam(critic.parameters(), lr=self.learning_rate, foreach=True)
+        generator = th.Generator(device=self.device).manual_seed(self.seed + 2)
+        curves, losses = [values()], []
+        stopped: list[int | None] = [None] * k
+        final: list[th.Tensor | None] = [None] * k
+        final_loss = [float("nan")] * k
+        for step in range(1, self.n_steps + 1):
+            losses.append(self._td_step(critic, target, optimizer, self._batch(generator), next_actions))
+            if step % self.target_update_interval != 0 and step != self.n_steps:
+                continue
+            target.load_state_dict(critic.state_dict())
+            curves.append(values())
+            loss = th.stack(losses).mean(dim=0).cpu().numpy() / self.n_critics
+            losses = []
+            curve = self._curve(curves)
+            for j in range(k):
+                if stopped[j] is None and (self._settled(list(curve[:, j])) or step == self.n_steps):
+                    stopped[j], final[j], final_loss[j] = step, curves[-1][j], float(loss[j])
+            if all(s is not None for s in stopped):
+                break
+        for j in range(k):  # a budget of 0 steps: the start's value (the behaviour's fit alone)
+            if stopped[j] is None:
+                stopped[j], final[j] = 0, curves[-1][j]
+        return curves, stopped, final, final_loss  # type: ignore[return-value]
+
+    def _result(self, values: th.Tensor, stopped: int, loss: float, curve: np.ndarray, n_initial: int) -> FQEResult:
+        """One policy's result: the aggregate's value with the members' t interval, and its curve up to ``stopped``."""
+        v = values.cpu().numpy().astype(np.float64) * self.reward_unit / (1 - self.gamma)
+        members, point = v[:-1], float(v[-1])
+        n_curve = 1 + stopped // self.target_update_interval + int(stopped % self.target_update_interval > 0)
+        half = t_quantile_975(len(members) - 1) * float(np.std(members, ddof=1)) if len(members) > 1 else float("nan")
+        return FQEResult(
+            value=point, value_low=point - half, value_high=point + half, gamma=self.gamma,
+            n_initial_states=n_initial, n_steps=int(stopped), n_target_updates=n_curve - 1,
+            converged=bool(0 < stopped < self.n_steps or self._settled(list(curve[:n_curve]))),
+            loss=loss, member_values=[float(x) for x in members], curve=[float(x) for x in curve[:n_curve]],
+        )  # fmt: skip
+
     def fit(self, policy_fns: Sequence[PolicyFn], initial_observations: np.ndarray | None = None) -> list[FQEResult]:
         """Judge ``policy_fns`` (K of them, one batched network) from the shared start; one :class:`FQEResult` each.
 
@@ -374,82 +478,15 @@ class FQE:
         began = time.perf_counter()
         obs0_np = self.data.observations[self.data.episode_starts] if initial_observations is None else initial_observations
         obs0_np = np.asarray(obs0_np, dtype=np.float32).reshape(len(obs0_np), -1)
-        next_obs_np = self.next_obs.cpu().numpy()
-        draws = [(self._scaled(fn, next_obs_np), self._scaled(fn, obs0_np)) for fn in policy_fns]
-        n_samples = max(d[0].shape[0] for d in draws)  # deterministic policies' one draw repeated
-        rep = lambda x: np.concatenate([x] * (n_samples // x.shape[0]))  # noqa: E731
-        next_actions = th.as_tensor(np.stack([rep(d[0]) for d in draws]), device=self.device)  # (K, S, N, a)
-        actions0 = th.as_tensor(np.stack([rep(d[1]) for d in draws]), device=self.device)  # (K, S, M, a)
+        # pi(s') and pi(s0) are drawn once: the policies are fixed, only the critics move
+        next_actions, actions0 = self._draws(policy_fns, obs0_np)
         obs0 = th.as_tensor(obs0_np, device=self.device)[None].expand(self.n_critics, -1, -1)
-        actions0 = actions0[:, None].expand(-1, self.n_critics, -1, -1, -1)  # (K, n_critics, S, M, a)
-        if initial_observations is None:  # the fit's own episodes: the members' resample of them
-            counts = _episode_bootstrap(self.data.episode_lengths, self.n_critics, self.seed)
-        else:
-            counts = _episode_bootstrap(np.ones(len(obs0_np), int), self.n_critics, self.seed + 7)
-        if not self.bootstrap:
-            counts = np.ones_like(counts)
-        weights = th.as_tensor(counts / counts.sum(axis=1, keepdims=True), dtype=th.float32, device=self.device)
-
-        start = self.start()
-        critic = self._critic(k).to(self.device)
-        critic.load_state_dict({n: v.repeat(k, *([1] * (v.dim() - 1))) if n.startswith("layers") else v for n, v in start.items()})
-        target = self._critic(k).to(self.device).requires_grad_(False)
-        target.load_state_dict(critic.state_dict())
-        optimizer = th.optim.Adam(critic.parameters(), lr=self.learning_rate, foreach=True)
-        generator = th.Generator(device=self.device).manual_seed(self.seed + 2)
-
-        def values() -> th.Tensor:
-            """(K, n_critics + 1): each member's value at its resample of the states, then the aggregate's mean over all of them."""
-            with th.no_grad():
-                q = self._q(critic, obs0, actions0).clamp(*self.clip).view(k, self.n_critics, -1)  # (K, n_critics, M)
-            members = (q * weights[None]).sum(dim=2)
-            point = self._agg(q.view(k * self.n_critics, -1), k).mean(dim=1).mean(dim=1)
-            return th.cat([members, point[:, None]], dim=1)
-
-        curves, losses = [values()], []
-        stopped: list[int | None] = [None] * k
-        final: list[th.Tensor | None] = [None] * k
-        final_loss = [float("nan")] * k
-        n_updates = 0
-        for step in range(1, self.n_steps + 1):
-            i = self._batch(generator)  # (n_critics, B), the same rows for every policy
-            with th.no_grad():
-                next_q = self._target_q(target, i, next_actions)  # (K, n_critics, B)
-                y = (self.rewards[i] + self.gamma * self.not_terminated[i] * next_q).clamp(*self.clip)
-            q = critic(self.obs[i].repeat(k, 1, 1), self.actions[i].repeat(k, 1, 1)).view(k, self.n_critics, -1)
-            per_policy = ((q - y) ** 2).mean(dim=2).sum(dim=1)  # (K,)
-            optimizer.zero_grad()
-            per_policy.sum().backward()
-            optimizer.step()
-            losses.append(per_policy.detach())
-            if step % self.target_update_interval == 0 or step == self.n_steps:
-                target.load_state_dict(critic.state_dict())
-                n_updates += 1
-                curves.append(values())
-                loss = th.stack(losses).mean(dim=0).cpu().numpy() / self.n_critics
-                losses = []
-                curve = th.stack(curves)[:, :, -1].cpu().numpy() * self.reward_unit / (1 - self.gamma)  # (T, K)
-                for j in range(k):
-                    if stopped[j] is None and (self._settled(list(curve[:, j])) or step == self.n_steps):
-                        stopped[j], final[j], final_loss[j] = step, curves[-1][j], float(loss[j])
-                if all(s is not None for s in stopped):
-                    break
-        for j in range(k):  # a budget of 0 steps: the start's value (the behaviour's fit alone)
-            if stopped[j] is None:
-                stopped[j], final[j] = 0, curves[-1][j]
-        curve = (th.stack(curves)[:, :, -1].cpu().numpy() * self.reward_unit / (1 - self.gamma)).T  # (K, T)
-        results = []
-        for j in range(k):
-            v = final[j].cpu().numpy().astype(np.float64) * self.reward_unit / (1 - self.gamma)
-            members, point = v[:-1], float(v[-1])
-            n_curve = 1 + stopped[j] // self.target_update_interval + int(stopped[j] % self.target_update_interval > 0)
-            half = t_quantile_975(len(members) - 1) * float(np.std(members, ddof=1)) if len(members) > 1 else float("nan")
-            results.append(FQEResult(
-                value=point, value_low=point - half, value_high=point + half, gamma=self.gamma,
-                n_initial_states=len(obs0_np), n_steps=int(stopped[j]), n_target_updates=n_curve - 1,
-                converged=bool(0 < stopped[j] < self.n_steps or self._settled(list(curve[j, :n_curve]))),
-                loss=final_loss[j], member_values=[float(x) for x in members], curve=[float(x) for x in curve[j, :n_curve]],
-            ))  # fmt: skip
+        weights = self._start_weights(len(obs0_np), own_starts=initial_observations is None)
+        critic, target = self._networks(k)
+        values = lambda: self._values(critic, obs0, actions0, weights)  # noqa: E731
+        curves, stopped, final, final_loss = self._regress(critic, target, next_actions, values)
+        curve = self._curve(curves).T  # (K, T)
+        results = [self._result(final[j], stopped[j], final_loss[j], curve[j], len(obs0_np)) for j in range(k)]
         logger.info("FQE of %d policies: %d steps, %.1f s", k, max(s or 0 for s in stopped), time.perf_counter() - began)
         for j, r in enumerate(results):
             every = max(1, len(r.curve) // 10)
@@ -457,7 +494,6 @@ class FQE:
                         j, r.value, r.value_low, r.value_high, "converged" if r.converged else "budget spent",
                         r.n_target_updates, every, " ".join(f"{v:.4g}" for v in r.curve[::every]))  # fmt: skip
         return results
-
 
 
 def fqe(
