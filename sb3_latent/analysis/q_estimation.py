@@ -129,26 +129,8 @@ def q_error(
     episodes, result = record_rollouts(
         model, loaded.env, n_episodes, deterministic, loaded.seed + 20_000 if seed is None else seed, loaded.score_fn
     )
-    obs, actions, returns = [], [], []
-    for ep in episodes:
-        g = discounted_returns(ep.rewards * scale + shift, gamma, terminated=ep.terminated)
-        keep = np.ones(len(ep), dtype=bool)
-        if not ep.terminated and truncation == "drop":
-            keep = tail_weights(len(ep), gamma) <= tail_weight
-        obs.append(ep.observations[keep])
-        actions.append(ep.actions[keep])
-        returns.append(g[keep])
-    n_steps = sum(len(ep) for ep in episodes)
-    g_all = np.concatenate(returns)
-    if g_all.size == 0:
-        longest = max(len(ep) for ep in episodes)
-        raise ConfigError(
-            f"{loaded.run_dir}: every rollout was cut by the time limit within {longest} steps, too short for "
-            f"gamma={gamma} (the missing tail weighs more than tail_weight={tail_weight} at every step). "
-            "Use truncation='ignore' (--truncation ignore: G_t cut at the limit, biased low near it), a larger "
-            "tail_weight, or a smaller gamma."
-        )
-    q = critic_values(model, np.concatenate(obs), np.concatenate(actions), target=target_critic)
+    obs, actions, g_all = _kept_steps(episodes, scale, shift, gamma, truncation, tail_weight, loaded.run_dir)
+    q = critic_values(model, obs, actions, target=target_critic)
     stats = {"min": q_error_stats(q.min(axis=0), g_all), "q1": q_error_stats(q[0], g_all)}
     out = QErrorResult(
         run_dir=str(loaded.run_dir),
@@ -161,7 +143,7 @@ def q_error(
         truncation=truncation,
         tail_weight=float(tail_weight),
         n_episodes=n_episodes,
-        n_steps=n_steps,
+        n_steps=sum(len(ep) for ep in episodes),
         n_steps_used=int(g_all.size),
         episode_returns=[float(r) for r in result.returns],
         normalized_score=result.mean_normalized_score,
@@ -169,15 +151,48 @@ def q_error(
         q=q,
         g=g_all,
     )
-    if write:
-        np.savez(loaded.run_dir / Q_ERROR_NPZ, q=q, g=g_all)
-        out.files["npz"] = str(loaded.run_dir / Q_ERROR_NPZ)
-    if plot:
-        out.files["png"] = str(plot_q_error(out, loaded.run_dir / Q_ERROR_PNG))
-    if write:
-        out.files["json"] = str(loaded.run_dir / Q_ERROR_JSON)
-        (loaded.run_dir / Q_ERROR_JSON).write_text(json.dumps(out.to_dict(), indent=2))
+    _write_files(out, Path(loaded.run_dir), write, plot)
     return out
+
+
+def _kept_steps(
+    episodes: Sequence[Any], scale: float, shift: float, gamma: float, truncation: str, tail_weight: float,
+    run_dir: str | Path,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """The observations, actions and returns G_t (from ``r * scale + shift``, the critic's units) of the steps
+    kept: all of a terminated episode's; of a cut one, all with ``"ignore"``, else those whose missing tail
+    weighs at most ``tail_weight``."""
+    obs, actions, returns = [], [], []
+    for ep in episodes:
+        g = discounted_returns(ep.rewards * scale + shift, gamma, terminated=ep.terminated)
+        keep = np.ones(len(ep), dtype=bool)
+        if not ep.terminated and truncation == "drop":
+            keep = tail_weights(len(ep), gamma) <= tail_weight
+        obs.append(ep.observations[keep])
+        actions.append(ep.actions[keep])
+        returns.append(g[keep])
+    g_all = np.concatenate(returns)
+    if g_all.size == 0:
+        longest = max(len(ep) for ep in episodes)
+        raise ConfigError(
+            f"{run_dir}: every rollout was cut by the time limit within {longest} steps, too short for "
+            f"gamma={gamma} (the missing tail weighs more than tail_weight={tail_weight} at every step). "
+            "Use truncation='ignore' (--truncation ignore: G_t cut at the limit, biased low near it), a larger "
+            "tail_weight, or a smaller gamma."
+        )
+    return np.concatenate(obs), np.concatenate(actions), g_all
+
+
+def _write_files(out: QErrorResult, run_dir: Path, write: bool, plot: bool) -> None:
+    """``q_error.npz`` (per-step Q and G), the scatter and ``q_error.json`` (which lists both) in the run folder."""
+    if write:
+        np.savez(run_dir / Q_ERROR_NPZ, q=out.q, g=out.g)
+        out.files["npz"] = str(run_dir / Q_ERROR_NPZ)
+    if plot:
+        out.files["png"] = str(plot_q_error(out, run_dir / Q_ERROR_PNG))
+    if write:
+        out.files["json"] = str(run_dir / Q_ERROR_JSON)
+        (run_dir / Q_ERROR_JSON).write_text(json.dumps(out.to_dict(), indent=2))
 
 
 def plot_q_error(result: QErrorResult, path: str | Path) -> Path:
