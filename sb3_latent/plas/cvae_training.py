@@ -59,53 +59,69 @@ def train_cvae(
     device = get_device(device)
     if seed is not None:
         set_random_seed(seed, using_cuda=device.type == "cuda")
-    obs = th.as_tensor(np.asarray(data.observations, dtype=np.float32), device=device)
-    actions = th.as_tensor(np.asarray(data.scaled_actions(), dtype=np.float32), device=device)
-    n = obs.shape[0]
-    if obs.ndim != 2 or actions.ndim != 2 or actions.shape[0] != n or n == 0:
-        raise ValueError(
-            f"expected observations (N, obs_dim) and actions (N, act_dim), got {obs.shape}, {actions.shape}"
-        )
-
+    obs, actions = _pairs(data, device)
     model = ConditionalVAE(obs.shape[1], actions.shape[1], latent_dim=latent_dim, hidden_sizes=hidden_sizes)
     if normalize_observations:
-        mean = getattr(data, "obs_mean", None)
-        std = getattr(data, "obs_std", None)
-        if mean is None or std is None:
-            mean, std = data.observations.mean(0), np.maximum(data.observations.std(0), 1e-3)
-        model.set_observation_stats(mean, std)
+        model.set_observation_stats(*_observation_stats(data))
     model.to(device).train()
     optimizer = th.optim.Adam(model.parameters(), lr=learning_rate)
 
-    recon_sum = th.zeros((), device=device)
-    kl_sum = th.zeros((), device=device)
-    n_logged = 0
+    # Loss sums kept on the device: one host sync per log_interval, not per step.
+    sums, n_logged = th.zeros(2, device=device), 0
     with tqdm(total=n_steps, desc="CVAE", unit="step", disable=not progress_bar, mininterval=0.5) as bar:
         for step in range(1, n_steps + 1):
-            idx = th.randint(n, (batch_size,), device=device)
+            idx = th.randint(obs.shape[0], (batch_size,), device=device)
             loss, recon_loss, kl_loss = model.loss(obs[idx], actions[idx], kl_weight=kl_weight)
-            if not math.isfinite(loss.item()):
-                raise FloatingPointError(
-                    f"CVAE loss became {loss.item()} at step {step} (recon={recon_loss.item()}, "
-                    f"kl={kl_loss.item()}); try a lower learning_rate (now {learning_rate:g}) "
-                    "or normalize_observations=True."
-                )
+            _check_finite(loss, recon_loss, kl_loss, step, learning_rate)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
 
-            recon_sum += recon_loss.detach()
-            kl_sum += kl_loss.detach()
+            sums[0] += recon_loss.detach()
+            sums[1] += kl_loss.detach()
             n_logged += 1
             if step % log_interval == 0 or step == n_steps:
-                recon_mean, kl_mean = recon_sum.item() / n_logged, kl_sum.item() / n_logged
-                if logger is not None:
-                    logger.record("cvae/recon_loss", recon_mean)
-                    logger.record("cvae/kl_loss", kl_mean)
-                    logger.dump(step)
-                bar.set_postfix(recon=f"{recon_mean:.4g}", kl=f"{kl_mean:.4g}", refresh=False)
-                recon_sum.zero_()
-                kl_sum.zero_()
+                _log_means(sums, n_logged, step, logger, bar)
                 n_logged = 0
             bar.update(1)
     return model.freeze()
+
+
+def _pairs(data: ActionData, device: th.device) -> tuple[th.Tensor, th.Tensor]:
+    """The observations (N, obs_dim) and scaled actions (N, act_dim) as float32 tensors on ``device``."""
+    obs = th.as_tensor(np.asarray(data.observations, dtype=np.float32), device=device)
+    actions = th.as_tensor(np.asarray(data.scaled_actions(), dtype=np.float32), device=device)
+    if obs.ndim != 2 or actions.ndim != 2 or actions.shape[0] != obs.shape[0] or obs.shape[0] == 0:
+        raise ValueError(
+            f"expected observations (N, obs_dim) and actions (N, act_dim), got {obs.shape}, {actions.shape}"
+        )
+    return obs, actions
+
+
+def _observation_stats(data: ActionData) -> tuple[np.ndarray, np.ndarray]:
+    """The dataset's own observation mean and std, else computed here (the std floored at 1e-3)."""
+    mean, std = getattr(data, "obs_mean", None), getattr(data, "obs_std", None)
+    if mean is None or std is None:
+        mean, std = data.observations.mean(0), np.maximum(data.observations.std(0), 1e-3)
+    return mean, std
+
+
+def _check_finite(loss: th.Tensor, recon_loss: th.Tensor, kl_loss: th.Tensor, step: int, learning_rate: float) -> None:
+    """Stop at the first NaN or infinite loss, with the usual remedies."""
+    if not math.isfinite(loss.item()):
+        raise FloatingPointError(
+            f"CVAE loss became {loss.item()} at step {step} (recon={recon_loss.item()}, "
+            f"kl={kl_loss.item()}); try a lower learning_rate (now {learning_rate:g}) "
+            "or normalize_observations=True."
+        )
+
+
+def _log_means(sums: th.Tensor, n_logged: int, step: int, logger: Logger | None, bar: tqdm) -> None:
+    """Record and show the mean reconstruction and KL losses since the last record, then reset the sums."""
+    recon_mean, kl_mean = sums[0].item() / n_logged, sums[1].item() / n_logged
+    if logger is not None:
+        logger.record("cvae/recon_loss", recon_mean)
+        logger.record("cvae/kl_loss", kl_mean)
+        logger.dump(step)
+    bar.set_postfix(recon=f"{recon_mean:.4g}", kl=f"{kl_mean:.4g}", refresh=False)
+    sums.zero_()
