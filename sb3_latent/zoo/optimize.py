@@ -192,6 +192,21 @@ def _records_env(train_args: Any) -> bool:
     return bool(load(train_args.dataset).has_env)
 
 
+@dataclass
+class _Plan:
+    """What every trial of the study shares: its base settings and budget, and where the study lives."""
+
+    config: dict[str, Any]
+    n_timesteps: int
+    eval_freq: int
+    objective_kind: str
+    study_name: str
+    storage_url: str
+    study_dir: Path
+    #: the study's user attributes (:data:`STUDY_KEYS` among them)
+    attrs: dict[str, Any]
+
+
 def optimize(train_args: Any, args: OptimizeArgs, track: TrackSettings | None = None) -> dict[str, Any]:
     """Run (or join, or continue) the study and write its report; returns ``report.json``'s content.
 
@@ -202,19 +217,42 @@ def optimize(train_args: Any, args: OptimizeArgs, track: TrackSettings | None = 
         import optuna
     except ImportError:
         raise ConfigError("--optimize needs Optuna: pip install 'sb3-latent[optimize]' (or pip install optuna)") from None
-    from filelock import FileLock
 
     from sb3_latent.zoo.registry import get_algo
-    from sb3_latent.zoo.training import merged_hyperparams
 
     algo = get_algo(train_args.algo)
     sample = get_sampler(algo.name)
+    _check_flags(train_args, args)
+    plan = _plan(train_args, args, algo)
+    optuna.logging.set_verbosity(optuna.logging.INFO if train_args.verbose else optuna.logging.WARNING)
+    study = _open_study(plan, args)
+    print(f"Study {plan.study_name} on {masked(plan.storage_url)}: {len(study.trials)} trials so far; this worker runs "
+          f"{args.n_trials if args.max_total_trials is None else f'up to {args.max_total_trials} in all'}.")  # fmt: skip
+    objective = _objective(train_args, plan, sample, track)
+    n_trials, callbacks = _trial_budget(study, args)
+    try:
+        with _cvae_cache(train_args.log_folder):
+            if n_trials != 0:
+                study.optimize(objective, n_trials=n_trials, n_jobs=args.n_jobs, callbacks=callbacks, gc_after_trial=True)
+    finally:
+        report = write_report(study, plan.study_dir, plan.storage_url)
+        print(_report_message(report, plan.study_dir))
+    return report
+
+
+def _check_flags(train_args: Any, args: OptimizeArgs) -> None:
     if train_args.resume:
         raise ConfigError("--optimize continues a study by --study-name on the same --storage, not --resume.")
     for flag, value, low in (("--n-trials", args.n_trials, 0), ("--max-total-trials", args.max_total_trials, 1),
                              ("--n-jobs", args.n_jobs, 1), ("--n-evaluations", args.n_evaluations, 1)):  # fmt: skip
         if value is not None and value < low:
             raise ConfigError(f"{flag} must be >= {low}, got {value}.")
+
+
+def _plan(train_args: Any, args: OptimizeArgs, algo: Any) -> _Plan:
+    """The checked base config, the budget and evaluations, and the study's name, storage and folder (made here)."""
+    from sb3_latent.zoo.training import merged_hyperparams
+
     config, _, entry = merged_hyperparams(train_args, algo)
     algo.check(config)
     n_timesteps = int(float(config.get("n_timesteps", 0)))
@@ -230,38 +268,48 @@ def optimize(train_args: Any, args: OptimizeArgs, track: TrackSettings | None = 
              "config_entry": entry, "eval_freq": eval_freq, "eval_episodes": train_args.eval_episodes,
              "seed": train_args.seed, "base_config": {k: to_yaml_value(v) for k, v in config.items()},
              "command": " ".join(["sb3-latent", *sys.argv[1:]])}  # fmt: skip
+    return _Plan(config, n_timesteps, eval_freq, objective_kind, study_name, storage_url, study_dir, attrs)
 
-    optuna.logging.set_verbosity(optuna.logging.INFO if train_args.verbose else optuna.logging.WARNING)
+
+def _open_study(plan: _Plan, args: OptimizeArgs) -> Any:
+    """Create or load the study, and check that it tunes what this worker would."""
+    import optuna
+    from filelock import FileLock
+
     # Two workers starting together would both create the tables of a new SQLite file
-    with FileLock(str(study_dir / ".create.lock")):
-        storage = make_storage(storage_url)
+    with FileLock(str(plan.study_dir / ".create.lock")):
+        storage = make_storage(plan.storage_url)
         study = optuna.create_study(
-            study_name=study_name, storage=storage, direction="maximize", load_if_exists=True,
+            study_name=plan.study_name, storage=storage, direction="maximize", load_if_exists=True,
             sampler=_sampler(args.sampler, args.n_startup_trials),
-            pruner=_pruner(args.pruner, args.n_startup_trials, n_timesteps),
+            pruner=_pruner(args.pruner, args.n_startup_trials, plan.n_timesteps),
         )  # fmt: skip
-        _check_study(study, attrs, storage_url)
-    print(f"Study {study_name} on {masked(storage_url)}: {len(study.trials)} trials so far; this worker runs "
-          f"{args.n_trials if args.max_total_trials is None else f'up to {args.max_total_trials} in all'}.")  # fmt: skip
+        _check_study(study, plan.attrs, plan.storage_url)
+    return study
+
+
+def _objective(train_args: Any, plan: _Plan, sample: Any, track: TrackSettings | None) -> Any:
+    """The study's objective: one training run per trial, in its own log folder, reporting its evaluations."""
+    import optuna
 
     def objective(trial: optuna.Trial) -> float:
-        params = sample(trial, config)
+        params = sample(trial, plan.config)
         trial.set_user_attr("hyperparams", {k: to_yaml_value(v) for k, v in params.items()})
         trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
         trial_args = replace(
-            train_args, hyperparams={**train_args.hyperparams, **params}, n_timesteps=n_timesteps,
-            log_folder=str(study_dir / f"trial_{trial.number}"), eval_freq=eval_freq, resume=False, exp_id=0,
-            no_progress=True, verbose=0, tensorboard_log=None,
+            train_args, hyperparams={**train_args.hyperparams, **params}, n_timesteps=plan.n_timesteps,
+            log_folder=str(plan.study_dir / f"trial_{trial.number}"), eval_freq=plan.eval_freq, resume=False,
+            exp_id=0, no_progress=True, verbose=0, tensorboard_log=None,
         )  # fmt: skip
         trial.set_user_attr("log_folder", trial_args.log_folder)
-        reporter = TrialReporter(trial, objective_kind, n_timesteps)
-        run_config = {"study": study_name, "trial": trial.number, "params": dict(trial.params)}
-        with tracked(track and replace(track, group=track.group or study_name), f"{study_name}/trial_{trial.number}",
+        reporter = TrialReporter(trial, plan.objective_kind, plan.n_timesteps)
+        run_config = {"study": plan.study_name, "trial": trial.number, "params": dict(trial.params)}
+        with tracked(track and replace(track, group=track.group or plan.study_name), f"{plan.study_name}/trial_{trial.number}",
                      "optimize", run_config) as tracker, reporting(lambda _: reporter):  # fmt: skip
             summary = _train_trial(trial_args)
             if tracker is not None:
                 tracker.finish(summary)
-        value, key = objective_value(summary, objective_kind)
+        value, key = objective_value(summary, plan.objective_kind)
         trial.set_user_attr("run_dir", summary.get("run_dir"))
         trial.set_user_attr("objective_key", key)
         if value is None:
@@ -269,24 +317,19 @@ def optimize(train_args: Any, args: OptimizeArgs, track: TrackSettings | None = 
         print(f"Trial {trial.number}: {key} {value:.4g} ({summary['run_dir']})")
         return value
 
-    callbacks = []
-    n_trials = args.n_trials
-    if args.max_total_trials is not None:
-        from optuna.study import MaxTrialsCallback
-        from optuna.trial import TrialState
+    return objective
 
-        counted = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)  # rl-zoo3's count: running ones too
-        callbacks.append(MaxTrialsCallback(args.max_total_trials, states=counted))
-        if len(study.get_trials(deepcopy=False, states=counted)) >= args.max_total_trials:
-            n_trials = 0
-    try:
-        with _cvae_cache(train_args.log_folder):
-            if n_trials != 0:
-                study.optimize(objective, n_trials=n_trials, n_jobs=args.n_jobs, callbacks=callbacks, gc_after_trial=True)
-    finally:
-        report = write_report(study, study_dir, storage_url)
-        print(_report_message(report, study_dir))
-    return report
+
+def _trial_budget(study: Any, args: OptimizeArgs) -> tuple[int | None, list[Any]]:
+    """This worker's trials and callbacks: ``--n-trials``, or up to ``--max-total-trials`` over all workers."""
+    if args.max_total_trials is None:
+        return args.n_trials, []
+    from optuna.study import MaxTrialsCallback
+    from optuna.trial import TrialState
+
+    counted = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING)  # rl-zoo3's count: running ones too
+    n_trials = 0 if len(study.get_trials(deepcopy=False, states=counted)) >= args.max_total_trials else args.n_trials
+    return n_trials, [MaxTrialsCallback(args.max_total_trials, states=counted)]
 
 
 def _train_trial(trial_args: Any) -> dict[str, Any]:
