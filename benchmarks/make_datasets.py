@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import os
 import shlex
@@ -176,12 +175,10 @@ class SuiteConfig:
 
 
 def sha256(path: str | os.PathLike) -> str:
-    """SHA-256 of a file's bytes, as a hex string."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+    """SHA-256 of a file's bytes, as a hex string (the committed suites' hash: ``sb3_latent.data.suites``)."""
+    from sb3_latent.data.suites import file_sha256
+
+    return file_sha256(path)
 
 
 def checkpoint_path(run_dir: Path, step: int) -> Path:

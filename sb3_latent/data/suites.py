@@ -245,8 +245,9 @@ def _checked_part(suite_dir: Path, name: str, entry: Mapping[str, Any]) -> dict[
     path = suite_dir / name
     if not path.is_file():
         raise SuiteError(f"{path} is missing: check out the repository's benchmarks/data again (git checkout -- {path}).")
-    if file_sha256(path) != entry["sha256"]:
-        raise SuiteError(f"{path}: sha256 {file_sha256(path)} differs from the manifest's {entry['sha256']}; "
+    digest = file_sha256(path)
+    if digest != entry["sha256"]:
+        raise SuiteError(f"{path}: sha256 {digest} differs from the manifest's {entry['sha256']}; "
                          f"restore the file from git (git checkout -- {path}).")  # fmt: skip
     with np.load(path) as f:
         arrays = {k: f[k] for k in PART_ARRAYS}
