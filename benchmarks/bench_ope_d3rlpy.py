@@ -2,11 +2,12 @@
 
     python benchmarks/bench_ope_d3rlpy.py --workdir /tmp/ope_d3rlpy --out benchmarks/results/ope/d3rlpy_fqe.md
 
-The runs, their checkpoints, our FQE and the true returns are ``bench_ope.py``'s (imported, not
-rewritten): ``sb3-latent train --ope`` runs of BC and PLAS on the bundled ``sb3-latent/hopper/mixed-v0``
-with a checkpoint and ``--eval-episodes`` evaluation rollouts every ``--eval-freq`` steps
-(:func:`bench_ope.one_job`, FQE fitted on all transitions only), the truth from the run's
-``evaluations.npz`` (:func:`bench_ope.truth`), Spearman's rho (:func:`bench_ope.spearman`).
+The runs, their checkpoints, our FQE and the true returns are ``ope_train_runs.py``'s (the
+protocol of the first ``bench_ope.py``): ``sb3-latent train --ope`` runs of BC and PLAS on the bundled
+``sb3-latent/hopper/mixed-v0`` with a checkpoint and ``--eval-episodes`` evaluation rollouts every
+``--eval-freq`` steps (:func:`ope_train_runs.one_job`, FQE fitted on all transitions only), the truth
+from the run's ``evaluations.npz`` (:func:`ope_train_runs.truth`), Spearman's rho
+(:func:`sb3_latent.ope.validation.spearman`).
 
 Then, per checkpoint, d3rlpy's own FQE (``d3rlpy.ope.FQE``, d3rlpy 2.x) of the same policy: d3rlpy
 evaluates a d3rlpy algorithm, so the checkpoint goes in through :class:`D3rlpyPolicy`, which gives
@@ -42,9 +43,11 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench_ope  # noqa: E402  (the runs, checkpoints, truth and Spearman of bench_ope.py)
+import ope_train_runs  # noqa: E402  (the runs, their checkpoints and their truth)
 
-HOPPER = bench_ope.HOPPER
+from sb3_latent.ope.validation import spearman  # noqa: E402
+
+HOPPER = ope_train_runs.HOPPER
 D3RLPY_ROWS = "d3rlpy_fqe_rows.json"
 
 
@@ -137,13 +140,13 @@ def d3rlpy_fqe_run(run_dir: str | Path, n_steps: int, seed: int = 0) -> list[dic
 
 
 def one_run(spec: dict[str, Any]) -> None:
-    """One run in this process: bench_ope's job (train, our FQE on all transitions), then d3rlpy's FQE."""
+    """One run in this process: ope_train_runs' job (train, our FQE on all transitions), then d3rlpy's FQE."""
     logs = Path(spec["logs"])
     out = logs / D3RLPY_ROWS
     if out.is_file():
         return
     t0 = time.perf_counter()
-    bench_ope.one_job(spec)
+    ope_train_runs.one_job(spec)
     ours_s = time.perf_counter() - t0
     job = json.loads((logs / "ope_rows.json").read_text())
     t0 = time.perf_counter()
@@ -174,7 +177,7 @@ def run_table(spec: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any
     logs = Path(spec["logs"])
     job = json.loads((logs / "ope_rows.json").read_text())
     theirs = json.loads((logs / D3RLPY_ROWS).read_text())
-    true = bench_ope.truth(Path(job["run_dir"]))
+    true = ope_train_runs.truth(Path(job["run_dir"]))
     ours = {r["step"]: r for r in job["rows"] if r["model"] == "checkpoint" and r["fqe_fit"] == "all"}
     d3 = {r["step"]: r for r in theirs["rows"]}
     steps = sorted(s for s in ours if s in d3 and s in true)
@@ -190,10 +193,10 @@ def run_table(spec: dict[str, Any]) -> tuple[list[dict[str, Any]], dict[str, Any
                                "job_s": theirs["job_s"], "d3rlpy_total_s": theirs["d3rlpy_total_s"],
                                "ended": (logs / D3RLPY_ROWS).stat().st_mtime}  # fmt: skip
     for key in ESTIMATES:
-        summary[f"spearman_{key}"] = bench_ope.spearman(col(key), returns)
+        summary[f"spearman_{key}"] = spearman(col(key), returns)
         summary[f"regret_{key}"] = regret(col(key), scores)
         summary[f"pick_{key}"] = steps[int(np.argmax(col(key)))]
-    summary["spearman_step"] = bench_ope.spearman(np.array(steps, float), returns)
+    summary["spearman_step"] = spearman(np.array(steps, float), returns)
     summary["regret_step"] = float(scores.max() - scores[-1])  # the last checkpoint
     return rows, summary
 
@@ -225,8 +228,8 @@ def markdown(rows: list[dict[str, Any]], summaries: list[dict[str, Any]], settin
     )
     col = lambda k: np.array([r[k] for r in rows], dtype=float)  # noqa: E731
     lines += ["", f"Pooled over all {len(rows)} checkpoints (runs mixed): Spearman with the true return: our FQE value "
-              f"{_f(bench_ope.spearman(col('ours_value'), col('true_return')))}, d3rlpy FQE value "
-              f"{_f(bench_ope.spearman(col('d3rlpy_value'), col('true_return')))}; Pearson between the two values "
+              f"{_f(spearman(col('ours_value'), col('true_return')))}, d3rlpy FQE value "
+              f"{_f(spearman(col('d3rlpy_value'), col('true_return')))}; Pearson between the two values "
               f"{_f(pearson(col('ours_value'), col('d3rlpy_value')))}.", "",
               "### Per checkpoint (env reward units; values discounted at gamma 0.99, true returns undiscounted)", "",
               "| run | step | true return | true score (± SE) | our FQE value | d3rlpy FQE value | "
@@ -267,7 +270,7 @@ def main() -> None:
         one_run(json.loads(args.job))
         return
     d3rlpy_steps = args.d3rlpy_steps or args.fqe_mc_steps + args.fqe_steps
-    args.pendulum_cvae_steps = None  # bench_ope.run_hyperparams reads it (Pendulum only)
+    args.pendulum_cvae_steps = None  # ope_train_runs.run_hyperparams reads it (Pendulum only)
 
     t_start = time.perf_counter()
     args.workdir.mkdir(parents=True, exist_ok=True)
@@ -277,13 +280,13 @@ def main() -> None:
     specs = []
     for algo in args.algos:
         for seed in args.seeds:
-            logs = bench_ope.job_dir(args.workdir, algo, HOPPER, seed)
+            logs = ope_train_runs.job_dir(args.workdir, algo, HOPPER, seed)
             logs.mkdir(parents=True, exist_ok=True)
             specs.append({"algo": algo, "dataset": HOPPER, "seed": seed, "steps": args.steps, "logs": str(logs),
                           "eval_freq": args.eval_freq, "eval_episodes": args.eval_episodes, "fraction": args.fraction,
                           "callback_fqe_steps": 1, "fqe_steps": args.fqe_steps, "fqe_mc_steps": args.fqe_mc_steps,
                           "fqe_net_arch": args.fqe_net_arch, "fqe_max_transitions": args.fqe_max_transitions,
-                          "hyperparams": bench_ope.run_hyperparams(algo, HOPPER, args), "fits": ["all"],
+                          "hyperparams": ope_train_runs.run_hyperparams(algo, HOPPER, args), "fits": ["all"],
                           "d3rlpy_steps": d3rlpy_steps})  # fmt: skip
     # the first PLAS run trains the CVAE the other PLAS seeds reuse (SB3_LATENT_CVAE_CACHE): no other starts before it ends
     first = {a: next(s for s in specs if s["algo"] == a) for a in args.algos}
@@ -320,7 +323,7 @@ def main() -> None:
         f"Runs: {', '.join(args.algos)} on {HOPPER}, seeds {args.seeds}, {args.steps} gradient steps (PLAS: TD3 stage, "
         f"its CVAE {args.cvae_steps} steps), a checkpoint and {args.eval_episodes} evaluation rollouts (the true return) "
         f"every {args.eval_freq} steps, `--ope --ope-fraction {args.fraction}` (the validation episodes whose initial "
-        f"states both FQEs are read at). Our FQE (`sb3_latent.ope`, via `bench_ope.one_job`): {args.fqe_net_arch} x 2 "
+        f"states both FQEs are read at). Our FQE (`sb3_latent.ope`, via `ope_train_runs.one_job`): {args.fqe_net_arch} x 2 "
         f"critics, {args.fqe_mc_steps} Monte-Carlo start steps + {args.fqe_steps} FQE steps, batch 256, on a random "
         f"{args.fqe_max_transitions}-transition subset of all transitions. d3rlpy's (`d3rlpy.ope.FQE`, d3rlpy "
         f"{_quiet_d3rlpy().__version__}): its defaults (256-256 critic, Adam 1e-4, batch 100, 1 critic, hard target "

@@ -1,8 +1,6 @@
-"""Smoke tests of the benchmark scripts: benchmarks/bench_export_latency.py run at a tiny budget, and
-benchmarks/bench_ope.py's metrics (Spearman, regret@1, the tables) against hand-computed values.
-
-bench_ope.py end to end (two nested processes per run, rollouts, FQE) takes about a minute even at
-its smallest settings on a loaded 2-core machine, so its pure functions are tested instead.
+"""Smoke tests of the benchmark scripts: benchmarks/bench_export_latency.py run at a tiny budget,
+benchmarks/bench_ope.py end to end on three tiny runs (its metrics' maths: tests/test_ope_validation.py),
+the d3rlpy adapter, the grid-table merge.
 """
 
 from __future__ import annotations
@@ -23,13 +21,9 @@ BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 def _script(name: str):
     spec = importlib.util.spec_from_file_location(f"_bench_{name}", BENCHMARKS / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while it runs
     spec.loader.exec_module(module)
     return module
-
-
-@pytest.fixture(scope="module")
-def bench_ope():
-    return _script("bench_ope")
 
 
 # --------------------------------------------------------------------------- bench_export_latency.py
@@ -56,86 +50,61 @@ def test_export_latency_tiny_budget_writes_a_row_per_algorithm(tmp_path):
 
 
 # --------------------------------------------------------------------------- bench_ope.py
-def test_ranks_average_ties(bench_ope):
-    np.testing.assert_array_equal(bench_ope.ranks(np.array([3.0, 1.0, 2.0, 2.0])), [4.0, 1.0, 2.5, 2.5])
+TINY = {"batch_size": 16, "policy_kwargs": "dict(net_arch=[16])"}
 
 
-@pytest.mark.parametrize("scipy", [True, False])
-def test_spearman_by_hand(bench_ope, monkeypatch, scipy):
-    if not scipy:
-        monkeypatch.setitem(sys.modules, "scipy.stats", None)  # the fallback: Pearson of average ranks
-    # no ties: 1 - 6 * sum(d^2) / (n (n^2 - 1)) = 1 - 6 * 2 / 60
-    assert bench_ope.spearman(np.array([1.0, 2.0, 3.0, 4.0]), np.array([1.0, 3.0, 2.0, 4.0])) == pytest.approx(0.8)
-    # a tie: ranks (1, 2.5, 2.5, 4) against (1, 2, 3, 4): 4.5 / sqrt(4.5 * 5) = 3 / sqrt(10)
-    assert bench_ope.spearman(np.array([1.0, 2.0, 2.0, 3.0]), np.arange(4.0)) == pytest.approx(3 / math.sqrt(10))
-    assert bench_ope.spearman(np.array([3.0, 2.0, 1.0]), np.array([1.0, 2.0, 3.0])) == pytest.approx(-1.0)
-    assert math.isnan(bench_ope.spearman(np.array([1.0, 2.0]), np.array([2.0, 1.0])))  # n < 3
-    assert math.isnan(bench_ope.spearman(np.ones(4), np.arange(4.0)))  # a constant side
+@pytest.fixture(scope="module")
+def ope_logs(pendulum_id, tmp_path_factory):
+    """Three finished runs on the Pendulum data (checkpoints at steps 10 and 20): bc seed 0, td3bc seeds 0 and 1."""
+    from sb3_latent.zoo import training
+
+    logs = tmp_path_factory.mktemp("bench_ope_logs")
+    for algo, seed in (("bc", 0), ("td3bc", 0), ("td3bc", 1)):
+        training.train(algo=algo, dataset=pendulum_id, log_folder=str(logs), n_timesteps=20, eval_freq=10,
+                       eval_episodes=1, seed=seed, device="cpu", hyperparams=dict(TINY), no_progress=True, verbose=0)  # fmt: skip
+    return logs
 
 
-def _fake_job(tmp_path: Path, algo: str = "plas", seed: int = 0) -> dict:
-    """A judged run of three checkpoints (steps 10, 20, 30): true scores 1, 3, 2 (returns 10x)."""
-    run = tmp_path / f"{algo}_{seed}"
-    run.mkdir()
-    # step 20 was evaluated twice: the last evaluation counts
-    np.savez(run / "evaluations.npz", timesteps=np.array([10, 20, 20, 30]),
-             results=np.array([[9.0, 11.0], [0.0, 0.0], [29.0, 31.0], [20.0, 20.0]]),
-             normalized_scores=np.array([[0.5, 1.5], [0.0, 0.0], [2.0, 4.0], [2.0, 2.0]]))  # fmt: skip
-    signals = {  # per step
-        "fqe_value": [5.0, 6.0, 7.0],  # ranks 1 2 3 against the truth's 1 3 2: rho 0.5, picks step 30
-        "fqe_value_low": [4.0, 5.0, 6.0],  # its interval: recorded, not a signal
-        "fqe_value_high": [6.0, 7.0, 8.0],
-        "td_error": [3.0, 1.0, 2.0],  # oriented -td: the truth's order
-        "q_initial": [1.0, float("nan"), 2.0],  # missing at a checkpoint: not judged
-        "action_distance": [0.1, 0.2, 0.3],  # oriented: ranks 3 2 1: rho -0.5, picks step 10
-    }
-    rows = [{"model": "checkpoint", "step": step, "fqe_fit": fit, **{k: v[i] for k, v in signals.items()}}
-            for fit in ("all", "train") for i, step in enumerate((10, 20, 30))]  # fmt: skip
-    rows.append({"model": "final", "step": 30, "fqe_fit": "all", **{k: 0.0 for k in signals}})  # not a checkpoint
-    return {"spec": {"algo": algo, "dataset": "me/ds-v0", "seed": seed}, "run_dir": str(run), "rows": rows}
+def test_bench_ope_end_to_end_at_a_tiny_scale(ope_logs, pendulum_id, tmp_path):
+    from sb3_latent.evaluation import rollouts
+    from sb3_latent.zoo.runs import load_run
 
-
-def test_run_metrics_spearman_and_regret_by_hand(bench_ope, tmp_path):
-    metrics = {m["signal"]: m for m in bench_ope.run_metrics(_fake_job(tmp_path))}
-    assert set(metrics) == set(bench_ope.SIGNAL_DEFS) | set(bench_ope.BASELINES)
-    expected = {  # signal: (rho, regret = best score 3 - the picked one's, picked step)
-        "FQE value (fit all)": (0.5, 1.0, 30),
-        "FQE value (fit train)": (0.5, 1.0, 30),
-        "- TD error": (1.0, 0.0, 20),
-        "- action distance": (-0.5, 2.0, 10),
-        "training step (last checkpoint)": (0.5, 1.0, 30),
-    }
-    for signal, (rho, regret, step) in expected.items():
-        m = metrics[signal]
-        assert (m["spearman"], m["regret"], m["picked_step"]) == (pytest.approx(rho), pytest.approx(regret), step), signal
-    random_pick = metrics["uniform random pick"]
-    assert math.isnan(random_pick["spearman"]) and random_pick["regret"] == pytest.approx(3.0 - 2.0)  # 3 - mean(1, 3, 2)
-    assert math.isnan(metrics["critic Q(s0)"]["spearman"]) and math.isnan(metrics["critic Q(s0)"]["regret"])
-    m = metrics["FQE value (fit all)"]
-    assert (m["n_checkpoints"], m["best_score"], m["best_step"], m["score_range"]) == (3, 3.0, 20, 2.0)
-    assert m["truth_se"] == pytest.approx(np.mean([0.5, 1.0, 0.0]))  # std(ddof=1) / sqrt(2) per step
-
-
-def test_aggregate_and_markdown_tables(bench_ope, tmp_path):
-    metrics = [m for seed in (0, 1) for m in bench_ope.run_metrics(_fake_job(tmp_path, "plas", seed))]
-    metrics += bench_ope.run_metrics(_fake_job(tmp_path, "bc", 0))
-    agg = bench_ope.aggregate(metrics)
-    cell = {(a["algo"], a["dataset"], a["signal"]): a for a in agg}
-    a = cell[("plas", "me/ds-v0", "FQE value (fit all)")]
-    assert (a["spearman"], a["spearman_std"], a["n_spearman"], a["regret"], a["n_runs"]) == (0.5, 0.0, 2, 1.0, 2)
-    assert cell[("all", "all", "- TD error")]["n_runs"] == 3 and cell[("plas+dqs", "all", "- TD error")]["n_runs"] == 2
-    assert cell[("plas", "me/ds-v0", "critic Q(s0)")]["n_runs"] == 0
-    text = bench_ope.markdown(agg, {"title": "# T", "description": "D", "command": "python benchmarks/bench_ope.py"})
-    assert text.startswith("# T\n") and "python benchmarks/bench_ope.py" in text
-    assert "| FQE value (fit all) | 0.50 ± 0.00 (3) | 1.00 ± 0.00 (3) | 0.50 ± 0.00 (2) | 1.00 ± 0.00 (2) |" in text
-    assert "| critic Q(s0) | - | - | - | - |" in text
-    # the Spearman table's plas row: every signal but critic Q(s0) (never defined here), then the training step
-    assert ("| plas | me/ds-v0 | 0.50 ± 0.00 (2) | 0.50 ± 0.00 (2) | - | "
-            "1.00 ± 0.00 (2) | -0.50 ± 0.00 (2) | 0.50 ± 0.00 (2) |") in text
-    # the regret table's: one more column, the random pick
-    assert ("| plas | me/ds-v0 | 1.00 ± 0.00 (2) | 1.00 ± 0.00 (2) | - | "
-            "0.00 ± 0.00 (2) | 2.00 ± 0.00 (2) | 1.00 ± 0.00 (2) | 1.00 ± 0.00 (2) |") in text
-    assert "| plas | me/ds-v0 | 3.0 | 2.0 | 0.5 |" in text  # the truth: best, best - worst, mean SE
+    bench = _script("bench_ope")
+    out = tmp_path / "ope"
+    argv = ["--logs", str(ope_logs), "--datasets", pendulum_id, "--out", str(out), "--rollouts", "3", "--min-candidates",
+            "4", "--bootstrap", "50", "--fqe-steps", "20", "--fqe-mc-steps", "10"]  # fmt: skip
+    content = bench.main(argv)
+    # 3 runs x (final = checkpoint 20, checkpoint 10, best = one of them): 2 policies each
+    candidates = content["candidates"]
+    assert len(candidates) == 6 and len(list((out / "candidates").glob("*.json"))) == 6
+    assert {(c["group"], c["seed"], c["step"]) for c in candidates} == {
+        (g, s, step) for g, s in (("bc", 0), ("td3bc", 0), ("td3bc", 1)) for step in (10, 20)}  # fmt: skip
+    (pool,) = content["pools"]
+    assert pool["picks"]["default"] == ["td3bc seed 0 final 20"]
+    metrics = content["metrics"][pendulum_id]
+    scores = np.array([c["score"] for c in candidates])
+    uniform = (scores.max() - scores.mean()) / np.ptp(scores)
+    assert metrics["uniform random pick"]["regret_1"] == pytest.approx(uniform)
+    for name, m in metrics.items():
+        for key in ("regret_1", "regret_3", "within"):
+            if key in m:
+                assert 0.0 <= m[key] <= 1.0 and m[f"{key}_low"] <= m[f"{key}_high"], (name, key)
+        assert -1.0 <= m.get("spearman", 0.0) <= 1.0
+    assert metrics["critic's Q(s0)"]["n"] == 4  # BC has no critic
+    default = next(c for c in candidates if c["label"] == "td3bc seed 0 final 20")
+    assert metrics["final model, default run"]["regret_1"] == pytest.approx((scores.max() - default["score"]) / np.ptp(scores))
+    # the truth: the repo's own evaluation rollouts from the same seeds
+    loaded = load_run(Path(default["model"]).parent, device="cpu", model_file=default["model"])
+    first = [rollouts(loaded.model, loaded.env, 1, score_fn=loaded.score_fn, seed=s).normalized_scores[0] for s in range(3)]
+    assert default["score"] == pytest.approx(np.mean(first), rel=1e-4)
+    md = (out / "ope_validation.md").read_text()
+    assert "python benchmarks/bench_ope.py --logs" in md and "Wall time" in md and f"## {pendulum_id}" in md
+    assert (out / "ope_validation.csv").read_text().count(pendulum_id) == len(metrics)
+    # a second invocation reuses every cached candidate and gives the same tables
+    stamps = {p: p.stat().st_mtime_ns for p in (out / "candidates").glob("*.json")}
+    again = bench.main(argv)
+    assert {p: p.stat().st_mtime_ns for p in (out / "candidates").glob("*.json")} == stamps
+    assert again["metrics"] == content["metrics"]
 
 
 # --------------------------------------------------------------------------- bench_ope_d3rlpy.py

@@ -227,6 +227,20 @@ def test_analyze_ope_writes_one_table_of_runs_and_checkpoints(runs, pendulum_id,
     assert "wrote" in capsys.readouterr().out
 
 
+def test_analyze_ope_fits_fqe_as_training_does(monkeypatch, tmp_path):
+    """The same estimator settings as the OPE callback: FQE's own budget, its defaults, the same transition cap."""
+    import sb3_latent.analysis.ope as analysis_ope
+    from sb3_latent.zoo.selection import OPE_MAX_TRANSITIONS
+
+    seen = []
+    monkeypatch.setattr(analysis_ope, "ope_run", lambda *a: seen.append(a) or [])
+    assert main(["analyze", "ope", str(tmp_path)]) == 0
+    assert main(["analyze", "ope", str(tmp_path), "--fqe-max-transitions", "0", "--fqe-critics", "3"]) == 0
+    (_, _, fqe_steps, *_, default), (*_, given) = seen
+    assert fqe_steps is None and default == {"max_transitions": OPE_MAX_TRANSITIONS}
+    assert given == {"n_critics": 3}  # 0: every transition, FQE's default
+
+
 def test_analyze_ope_bad_input_is_one_line_and_exit_code_2(runs, tmp_path, capsys):
     assert main(["analyze", "ope", str(tmp_path / "missing"), "--device", "cpu"]) == 2
     assert "not a run folder" in capsys.readouterr().err

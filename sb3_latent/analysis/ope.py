@@ -22,6 +22,7 @@ import numpy as np
 from sb3_latent.analysis.tables import write_csv
 from sb3_latent.cli_utils import ERROR_EXIT_CODE, HelpFormatter, print_error
 from sb3_latent.zoo.config import ConfigError
+from sb3_latent.zoo.selection import OPE_MAX_TRANSITIONS
 
 #: what FQE fits on: the whole dataset, the training split, or the validation split itself
 FQE_FITS = ("all", "train", "validation")
@@ -180,6 +181,9 @@ def add_ope_parser(analyses: argparse._SubParsersAction) -> None:
                    help="FQE critics' hidden sizes (default 64 64)")  # fmt: skip
     p.add_argument("--fqe-critics", type=int, default=None, metavar="N",
                    help="FQE's bootstrap ensemble per model, for the 95%% interval (default 5)")  # fmt: skip
+    p.add_argument("--fqe-max-transitions", type=int, default=OPE_MAX_TRANSITIONS, metavar="N",
+                   help="FQE fits on a seeded random subset of at most N transitions, as training's OPE "
+                   "does (0: all of them)")  # fmt: skip
     p.add_argument("--fraction", type=float, default=0.1, help="validation fraction when the run recorded no split")
     p.add_argument("--seed", type=int, default=0, help="split seed when the run recorded no split")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
@@ -195,7 +199,8 @@ def _run_ope(args: argparse.Namespace) -> int:
     for run_dir in args.run_dirs:
         try:
             given = {"monte_carlo_steps": args.fqe_mc_steps, "n_critics": args.fqe_critics,
-                     "net_arch": None if args.fqe_net_arch is None else tuple(args.fqe_net_arch)}  # fmt: skip
+                     "net_arch": None if args.fqe_net_arch is None else tuple(args.fqe_net_arch),
+                     "max_transitions": args.fqe_max_transitions or None}  # fmt: skip
             fqe_kwargs = {k: v for k, v in given.items() if v is not None}  # else FQE's defaults, as in training
             rows += ope_run(run_dir, args.checkpoints, args.fqe_steps, args.fqe_fit, args.fraction, args.seed, args.device,
                             fqe_kwargs)  # fmt: skip

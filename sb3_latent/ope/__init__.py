@@ -14,6 +14,8 @@
 - :func:`critic_values` / :func:`reward_units`: a model's own critic, Q(s, a) in the units it learned.
 - :class:`OffPolicyEvalCallback`: the same during training (``ope/*`` in the SB3 logger,
   ``ope.npz`` / ``ope.json``, the OPE-best model). ``sb3-latent analyze ope`` judges finished runs.
+- :mod:`~sb3_latent.ope.validation`: selection checked against the truth (Spearman, regret@k, exact
+  uniform regret, bootstrap intervals, seeded rollouts), what ``benchmarks/bench_ope.py`` reports.
 
     train, validation, info = split_episodes(data, fraction=0.1, seed=0)
     result = fqe(policy_fn_of(model), data, gamma=0.99, eval_data=validation)
@@ -37,6 +39,10 @@ _MODULES = {
     ],
     "callback": ["LOGGED", "OPE_BEST_MODEL", "OPE_JSON", "OPE_NPZ", "OffPolicyEvalCallback"],
     "critics": ["NoCriticError", "critic_values", "require_critic", "reward_units"],
+    "validation": [
+        "average_ranks", "bootstrap_indices", "interval", "mean_abs_error", "pearson", "regret_at_k", "seeded_rollouts",
+        "spearman", "uniform_regret_at_k",
+    ],
 }  # fmt: skip
 
 _LAZY = {name: module for module, names in _MODULES.items() for name in names}

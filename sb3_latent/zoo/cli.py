@@ -129,7 +129,9 @@ def _train_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--ope-fraction", type=float, default=0.1, metavar="F", help="fraction of whole episodes held out")
     p.add_argument(
-        "--ope-fqe-steps", type=int_at_least(1), default=2_000, metavar="N", help="FQE gradient steps per evaluation"
+        "--ope-fqe-steps", type=int_at_least(1), default=2_000, metavar="N",
+        help="cap on FQE's gradient steps per evaluation; the default value stands for FQE's own budget, "
+        "10 x ceil(5 / (1 - gamma)) with the early stop, as in `analyze ope`",
     )
     p.add_argument(
         "--select-by",
