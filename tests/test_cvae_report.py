@@ -190,6 +190,10 @@ def test_analyze_cvae_on_a_plas_run_folder(pendulum_id, tmp_path, capsys):
     assert saved["max_latent_action"] == 1.5 and saved["dataset"] == pendulum_id and saved["latent_dim"] == 2
     assert len(saved["recon_ratio"]) == 1 and saved["n_states"] == 50
     assert "| data's own actions |" in capsys.readouterr().out
+    args = parser.parse_args(["analyze", "cvae", run, "--n-states", "50", "--n-draws", "8", "--max-latent-action", "0.5",
+                              "--out", str(tmp_path / "half")])  # fmt: skip
+    assert args.func(args) == 0  # the run's bound overridden: the box measured at 0.5
+    assert json.loads((tmp_path / "half" / "cvae_report.json").read_text())["max_latent_action"] == 0.5
 
 
 def test_the_warning_reads_box_decodes_above_the_datas_own_floor():

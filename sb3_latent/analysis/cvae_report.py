@@ -346,8 +346,11 @@ def data_report(cvae: ConditionalVAE, data: Any, max_latent_action: float = 2.0,
     return cvae_report(cvae, data.observations, data.scaled_actions(), max_latent_action, **kwargs)
 
 
-def run_dir_report(run_dir: str | Path, **kwargs: Any) -> tuple[CVAEReport, dict[str, Any]]:
-    """The report of a PLAS run folder's CVAE on its dataset; also returns what identifies it."""
+def run_dir_report(
+    run_dir: str | Path, max_latent_action: float | None = None, **kwargs: Any
+) -> tuple[CVAEReport, dict[str, Any]]:
+    """The report of a PLAS run folder's CVAE on its dataset (at the run's latent bound unless
+    ``max_latent_action`` is given); also returns what identifies it."""
     import sb3_latent.data as sd
     from sb3_latent.plas.agent import CVAE_FILE
     from sb3_latent.zoo.config import ConfigError
@@ -359,7 +362,9 @@ def run_dir_report(run_dir: str | Path, **kwargs: Any) -> tuple[CVAEReport, dict
         raise ConfigError(f"{run} is not a PLAS run folder (no args.yml / {CVAE_FILE}).")
     dataset = str(read_yaml(run / "args.yml")["dataset"])
     hp = parse_hyperparams(read_yaml(run / "config.yml")) if (run / "config.yml").is_file() else {}
-    bound = float(hp.get("max_latent_action", PLAS_KEYS["max_latent_action"]))
+    if max_latent_action is None:
+        max_latent_action = hp.get("max_latent_action", PLAS_KEYS["max_latent_action"])
+    bound = float(max_latent_action)
     cvae = ConditionalVAE.load(run / CVAE_FILE)
     report = data_report(cvae, sd.load(dataset), bound, **kwargs)
     return report, {"dataset": dataset, "cvae": str(run / CVAE_FILE), "max_latent_action": bound}
