@@ -353,6 +353,7 @@ def run_dir_report(
     ``max_latent_action`` is given); also returns what identifies it."""
     import sb3_latent.data as sd
     from sb3_latent.plas.agent import CVAE_FILE
+    from sb3_latent.plas.latent_box import is_auto, read_latent_box
     from sb3_latent.zoo.config import ConfigError
     from sb3_latent.zoo.keys import PLAS_KEYS
     from sb3_latent.zoo.runs import parse_hyperparams, read_yaml
@@ -364,6 +365,8 @@ def run_dir_report(
     hp = parse_hyperparams(read_yaml(run / "config.yml")) if (run / "config.yml").is_file() else {}
     if max_latent_action is None:
         max_latent_action = hp.get("max_latent_action", PLAS_KEYS["max_latent_action"])
+        if is_auto(max_latent_action):
+            max_latent_action = read_latent_box(run)
     bound = float(max_latent_action)
     cvae = ConditionalVAE.load(run / CVAE_FILE)
     report = data_report(cvae, sd.load(dataset), bound, **kwargs)

@@ -37,6 +37,7 @@ from sb3_latent.plas.buffers import LatentReplayBuffer
 from sb3_latent.plas.cache import cached_cvae, cvae_settings, default_cache_dir
 from sb3_latent.plas.decoding import MAX_LATENT_ACTION
 from sb3_latent.plas.diagnostics import attach_latent_diagnostics
+from sb3_latent.plas.latent_box import data_latent_bound, is_auto, write_latent_box
 from sb3_latent.plas.plas import PLAS
 from sb3_latent.plas.policies import LatentTD3Policy
 from sb3_latent.plas.wrapper import LatentActionWrapper, find_latent_wrapper
@@ -93,7 +94,7 @@ def make_plas(
     cvae: str | Path | ConditionalVAE | None = None,
     cache_dir: str | Path | None = None,
     cvae_kwargs: dict[str, Any] | None = None,
-    max_latent_action: float = MAX_LATENT_ACTION,
+    max_latent_action: float | str = MAX_LATENT_ACTION,
     normalize_observations: bool = True,
     env: gym.Env | None = None,
     cvae_dir: str | Path | None = None,
@@ -116,7 +117,9 @@ def make_plas(
     :param cvae_kwargs: ``n_steps``, ``batch_size``, ``learning_rate``, ``hidden_sizes``,
         ``latent_dim``, ``kl_weight``, ``seed`` (defaults: the reference code's, 500k steps).
         ``normalize_observations`` comes from this function's argument.
-    :param max_latent_action: Bound of the latent box (2.0 in the reference code).
+    :param max_latent_action: Bound of the latent box (2.0 in the reference code), or ``"auto"``: the
+        bound holding 99 % of the data's encoder means (:func:`~sb3_latent.plas.latent_box.data_latent_bound`;
+        recorded in ``cvae_dir/latent_box.json`` and in ``setup.info``).
     :param normalize_observations: z-score observations with the dataset's statistics, in the CVAE
         and in the TD3's networks (saved with both).
     :param env: The raw env the agent acts in (default ``data.make_env()``); only its spaces are
@@ -140,6 +143,13 @@ def make_plas(
         if isinstance(cvae, ConditionalVAE):
             raise ValueError("cvae_dir copies a CVAE file: pass cvae as a path (or None).")
         cvae = atomic_copy(cvae, Path(cvae_dir) / CVAE_FILE)
+    if is_auto(max_latent_action):
+        module = cvae if isinstance(cvae, ConditionalVAE) else ConditionalVAE.load(cvae)
+        max_latent_action = data_latent_bound(module, data.observations, data.scaled_actions())
+        if cvae_dir is not None:
+            write_latent_box(cvae_dir, max_latent_action)
+    max_latent_action = float(max_latent_action)
+    info["max_latent_action"] = max_latent_action
     wrapped = latent_env(data.make_env() if env is None else env, cvae, max_latent_action=max_latent_action, phi=phi)
     warn_on_cvae(wrapped.cvae, data, max_latent_action)
 

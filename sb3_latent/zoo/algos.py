@@ -340,10 +340,16 @@ class PLASAlgo(Algo):
             kwargs["seed"] = 0 if run_seed is None else int(run_seed)
         return {**kwargs, "n_steps": own["cvae_n_timesteps"]}
 
-    def _latent(self, hyperparams: dict[str, Any]) -> dict[str, float]:
+    def _latent(self, hyperparams: dict[str, Any], run_dir: Path | None = None) -> dict[str, Any]:
+        """The latent box's settings; ``max_latent_action: auto`` is resolved at build time, and read back
+        from ``run_dir`` (its ``latent_box.json``) when a trained run is wrapped or loaded."""
+        from sb3_latent.plas.latent_box import AUTO, is_auto, read_latent_box
+
         phi = float(hyperparams.get("phi", 0.05)) if self.perturbation else 0.0
-        return {"max_latent_action": float(hyperparams.get("max_latent_action", PLAS_KEYS["max_latent_action"])),
-                "phi": phi}  # fmt: skip
+        bound = hyperparams.get("max_latent_action", PLAS_KEYS["max_latent_action"])
+        if is_auto(bound):
+            bound = AUTO if run_dir is None else read_latent_box(run_dir)
+        return {"max_latent_action": bound if bound == AUTO else float(bound), "phi": phi}
 
     def _build(
         self, hyperparams: dict[str, Any], ctor: dict[str, Any], own: dict[str, Any], data: OfflineData, env: gym.Env,
@@ -374,7 +380,7 @@ class PLASAlgo(Algo):
     ) -> gym.Env:
         from sb3_latent.plas.pipeline import latent_env
 
-        return latent_env(env, Path(run_dir) / CVAE_FILE, device=device, **self._latent(hyperparams))
+        return latent_env(env, Path(run_dir) / CVAE_FILE, device=device, **self._latent(hyperparams, Path(run_dir)))
 
     def load(
         self, path: str | Path, env: gym.Env, run_dir: Path, hyperparams: dict[str, Any], device: str = "auto"
@@ -382,7 +388,8 @@ class PLASAlgo(Algo):
         from sb3_latent.plas import load_plas
 
         variant = hyperparams.get("variant", PLAS_KEYS["variant"])
-        return load_plas(path, env, Path(run_dir) / CVAE_FILE, variant, device=device, **self._latent(hyperparams))
+        latent = self._latent(hyperparams, Path(run_dir))
+        return load_plas(path, env, Path(run_dir) / CVAE_FILE, variant, device=device, **latent)
 
     def resume_data(
         self, model: OffPolicyAlgorithm, data: OfflineData, env: gym.Env, hyperparams: dict[str, Any]

@@ -168,7 +168,7 @@ def _summary(
             "torch": torch.__version__,
             "python": platform.python_version(),
         },
-        **{k: v for k, v in info.items() if k.startswith("cvae_")},
+        **{k: v for k, v in info.items() if k.startswith("cvae_") or k == "max_latent_action"},  # PLAS: its box
         **artifacts,
     }
     return summary

@@ -110,7 +110,7 @@ RULES: dict[str, Rule] = {
     "cvae_latent_dim": nullable(POSITIVE_INT),
     "cvae_kl_weight": NON_NEGATIVE,
     "cvae_seed": nullable(NON_NEGATIVE_INT),  # null: the run's seed
-    "max_latent_action": POSITIVE,
+    "max_latent_action": AnyOf((choice("auto"), POSITIVE)),  # auto: read off the data (plas/latent_box.py)
     "phi": NON_NEGATIVE,
     "lmbda": UNIT,
     # DQS, Diffusion-QL, Diffusion-BC
