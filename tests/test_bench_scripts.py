@@ -182,3 +182,23 @@ def test_merge_grid_tables_without_a_table_exits_2(tmp_path):
                           capture_output=True, text=True)  # fmt: skip
     assert proc.returncode == 2
     assert "does not exist: pass a folder written by `sb3-latent benchmark`" in proc.stderr
+
+
+# --------------------------------------------------------------------------- plas_table.py
+def test_plas_table_reads_final_best_and_the_critics_peak_q_from_records(tmp_path, capsys):
+    import json
+
+    table = _script("plas_table")
+    for seed, (final, best, q) in enumerate([(10.0, 20.0, 300.0), (30.0, 40.0, 900.0)]):
+        cell = tmp_path / "plas" / "bench-walker2d-medium-v0" / str(seed)
+        cell.mkdir(parents=True)
+        (cell / "summary.json").write_text(json.dumps({"final_normalized_score": final, "best_normalized_score": best}))
+        (cell / "progress.csv").write_text(f"plas/q_mean,plas/q_bound\n{q / 2},781\n{q},781\n,\n")
+    assert table.main([f"default={tmp_path / 'plas'}"]) == 0
+    row = capsys.readouterr().out.splitlines()[2]
+    assert row == "| default | 20.0 ± 10.0 (30.0) [2]; Q 900 |"  # population std; the largest Q of any seed
+    assert table.main([f"default={tmp_path / 'plas'}", "--seeds", "0"]) == 0
+    assert capsys.readouterr().out.splitlines()[2] == "| default | 10.0 ± 0.0 (20.0) [1]; Q 300 |"
+    with pytest.raises(SystemExit) as exc:
+        table.main([f"nolabel{tmp_path}"])
+    assert exc.value.code == 2
