@@ -1,6 +1,6 @@
 """Smoke tests of the benchmark scripts: benchmarks/bench_export_latency.py run at a tiny budget,
 benchmarks/bench_ope.py end to end on three tiny runs (its metrics' maths: tests/test_ope_validation.py),
-the d3rlpy adapter, the grid-table merge.
+the d3rlpy adapter, the grid-table merge, the PLAS ablation table.
 """
 
 from __future__ import annotations
