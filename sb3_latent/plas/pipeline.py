@@ -143,13 +143,7 @@ def make_plas(
         if isinstance(cvae, ConditionalVAE):
             raise ValueError("cvae_dir copies a CVAE file: pass cvae as a path (or None).")
         cvae = atomic_copy(cvae, Path(cvae_dir) / CVAE_FILE)
-    if is_auto(max_latent_action):
-        module = cvae if isinstance(cvae, ConditionalVAE) else ConditionalVAE.load(cvae)
-        max_latent_action = data_latent_bound(module, data.observations, data.scaled_actions())
-        if cvae_dir is not None:
-            write_latent_box(cvae_dir, max_latent_action)
-    max_latent_action = float(max_latent_action)
-    info["max_latent_action"] = max_latent_action
+    info["max_latent_action"] = max_latent_action = _resolve_box(max_latent_action, cvae, data, cvae_dir)
     wrapped = latent_env(data.make_env() if env is None else env, cvae, max_latent_action=max_latent_action, phi=phi)
     warn_on_cvae(wrapped.cvae, data, max_latent_action)
 
@@ -168,6 +162,19 @@ def make_plas(
     )
     attach_latent_diagnostics(model)
     return PLASSetup(model, wrapped, LatentReplayBuffer.encode(data, wrapped.decoder, device=model.device), info)
+
+
+def _resolve_box(
+    max_latent_action: float | str, cvae: str | Path | ConditionalVAE, data: OfflineData, run_dir: str | Path | None
+) -> float:
+    """The latent box's bound: a number as given, ``"auto"`` read off the data (recorded in ``run_dir``)."""
+    if not is_auto(max_latent_action):
+        return float(max_latent_action)
+    module = cvae if isinstance(cvae, ConditionalVAE) else ConditionalVAE.load(cvae)
+    bound = data_latent_bound(module, data.observations, data.scaled_actions())
+    if run_dir is not None:
+        write_latent_box(run_dir, bound)
+    return bound
 
 
 def warn_on_cvae(cvae: ConditionalVAE, data: OfflineData, max_latent_action: float) -> str | None:
