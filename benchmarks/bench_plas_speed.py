@@ -196,10 +196,12 @@ def main() -> None:
             for name, fn in rows.items():
                 results[name] = max(results[name], fn())
         cvae_steps = max(1000, args.steps)
-        cvae_rates = {"ours": 0.0, "plain": 0.0}
+        sizes = [(750, 750), (256, 256)]  # the reference code's; the CPU suite's (zoo_configs/plas.yml, bench/*)
+        cvae_rates = {(size, kind): 0.0 for size in sizes for kind in ("ours", "plain")}
         for _ in range(args.repeats):  # interleaved, as above
-            cvae_rates["ours"] = max(cvae_rates["ours"], cvae_steps_per_s(data, cvae_steps))
-            cvae_rates["plain"] = max(cvae_rates["plain"], plain_cvae_steps_per_s(data, cvae_steps))
+            for size in sizes:
+                cvae_rates[size, "ours"] = max(cvae_rates[size, "ours"], cvae_steps_per_s(data, cvae_steps, size))
+                cvae_rates[size, "plain"] = max(cvae_rates[size, "plain"], plain_cvae_steps_per_s(data, cvae_steps, size))
 
     plain = results["plain PyTorch loop (reference maths)"]
     lines = [
@@ -212,13 +214,15 @@ def main() -> None:
         "|---|---|---|",
         *[f"| {name} | {rate:.1f} | {rate / plain:.2f} |" for name, rate in results.items()],
         "",
-        f"CVAE stage, 750-750, batch 100, {cvae_steps} steps a measurement:",
+        f"CVAE stage, batch 100, {cvae_steps} steps a measurement:",
         "",
-        "| implementation | grad steps/s | vs plain loop |",
-        "|---|---|---|",
-        f"| plain PyTorch loop (same model, loss, Adam) | {cvae_rates['plain']:.1f} | 1.00 |",
-        f"| `train_cvae` (PLAS's CVAE stage) | {cvae_rates['ours']:.1f} | {cvae_rates['ours'] / cvae_rates['plain']:.2f} |",
+        "| CVAE | implementation | grad steps/s | vs plain loop |",
+        "|---|---|---|---|",
     ]
+    for size in sizes:
+        name, rate, bare = "-".join(map(str, size)), cvae_rates[size, "ours"], cvae_rates[size, "plain"]
+        lines += [f"| {name} | plain PyTorch loop (same model, loss, Adam) | {bare:.1f} | 1.00 |",
+                  f"| {name} | `train_cvae` (PLAS's CVAE stage) | {rate:.1f} | {rate / bare:.2f} |"]  # fmt: skip
     table = "\n".join(lines)
     print(table)
     RESULTS.mkdir(exist_ok=True)
