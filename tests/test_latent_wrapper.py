@@ -80,7 +80,8 @@ def test_action_space(cvae_path):
 
 
 def test_step_decodes_with_the_current_observation(cvae_path):
-    env = LatentActionWrapper(RecordingEnv(), cvae_path)
+    assert LatentActionWrapper(RecordingEnv(), cvae_path).action_space.high.tolist() == [1.0] * 4  # the default box
+    env = LatentActionWrapper(RecordingEnv(), cvae_path, max_latent_action=2.0)
     cvae = ConditionalVAE.load(cvae_path)
     obs, _ = env.reset(seed=1)
     rng = np.random.default_rng(0)
@@ -101,7 +102,7 @@ def test_step_decodes_with_the_current_observation(cvae_path):
 
 
 def test_perturbation_residual(cvae_path):
-    env = LatentActionWrapper(RecordingEnv(), cvae_path, phi=0.3)
+    env = LatentActionWrapper(RecordingEnv(), cvae_path, max_latent_action=2.0, phi=0.3)
     cvae = ConditionalVAE.load(cvae_path)
     obs, _ = env.reset(seed=2)
     z, r = np.array([0.5, -1.0, 2.0, 0.0], np.float32), np.array([1.0, -0.5], np.float32)
@@ -186,7 +187,8 @@ def test_dict_observations(tmp_path):
 @pytest.mark.filterwarnings("ignore:.*render_mode")
 def test_sb3_vec_env(cvae_path):
     venv = make_vec_env(
-        RECORDING_ID, n_envs=2, seed=0, wrapper_class=LatentActionWrapper, wrapper_kwargs={"cvae": cvae_path}
+        RECORDING_ID, n_envs=2, seed=0, wrapper_class=LatentActionWrapper,
+        wrapper_kwargs={"cvae": cvae_path, "max_latent_action": 2.0},
     )
     assert venv.action_space == spaces.Box(-2.0, 2.0, (4,), np.float32)
     cvae = ConditionalVAE.load(cvae_path)
@@ -204,7 +206,7 @@ def test_gymnasium_vector_env(cvae_path):
         RECORDING_ID,
         num_envs=2,
         vectorization_mode="sync",
-        wrappers=[functools.partial(LatentActionWrapper, cvae=cvae_path)],
+        wrappers=[functools.partial(LatentActionWrapper, cvae=cvae_path, max_latent_action=2.0)],
     )
     assert venv.single_action_space == spaces.Box(-2.0, 2.0, (4,), np.float32)
     venv.reset(seed=0)

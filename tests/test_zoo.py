@@ -500,15 +500,18 @@ def test_plas_runs_both_stages_and_reuses_the_cvae(hopper_id, tmp_path):
     cache = tmp_path / "cvae_cache"
     assert len([p for p in cache.iterdir() if p.is_dir()]) == 1
 
-    # another seed and TD3 variant: same dataset and CVAE settings, so the same CVAE
-    second = _train(tmp_path, "plas", hopper_id, seed=1, hyperparams={"variant": "stock"})
+    # another TD3 variant, same seed: same dataset and CVAE settings, so the same CVAE
+    second = _train(tmp_path, "plas", hopper_id, hyperparams={"variant": "reference"})
     assert second["cvae_cached"] is True and second["cvae_path"] == first["cvae_path"]
     # another CVAE setting: a new one
     third = _train(tmp_path, "plas", hopper_id, hyperparams={"cvae_learning_rate": 3e-4})
     assert third["cvae_cached"] is False and len([p for p in cache.iterdir() if p.is_dir()]) == 2
-    # cvae_seed null: one CVAE per run seed, as the reference code trains them
-    per_seed = [_train(tmp_path, "plas", hopper_id, seed=s, hyperparams={"cvae_seed": None})["cvae_path"] for s in (0, 1)]
-    assert per_seed[0] == first["cvae_path"] and per_seed[1] != per_seed[0]  # seed 0: the default cvae_seed's CVAE
+    # the default cvae_seed (null): one CVAE per run seed, as the reference code trains them
+    other_seed = _train(tmp_path, "plas", hopper_id, seed=1)
+    assert other_seed["cvae_cached"] is False and other_seed["cvae_path"] != first["cvae_path"]
+    # cvae_seed 0: one CVAE shared by every run seed (seed 0's)
+    shared = _train(tmp_path, "plas", hopper_id, seed=1, hyperparams={"cvae_seed": 0})
+    assert shared["cvae_cached"] is True and shared["cvae_path"] == first["cvae_path"]
 
     data = sd.load(hopper_id)
     own = {**PLAS_KEYS, **TINY["plas"]}
@@ -531,7 +534,7 @@ def test_plas_p_carries_phi(pendulum_id, tmp_path):
         Path(summary["run_dir"]) / "final_model.zip",
         sd.dataset_env(pendulum_id),
         Path(summary["run_dir"]),
-        {"phi": 0.3},
+        {"phi": 0.3, "max_latent_action": 2.0},  # plas_p.yml's box (PLAS's default is 1.0)
         device="cpu",
     )
     assert model.policy.phi == 0.3 and model.action_space.shape == (2 + 1,)  # latent 2 * 1 + residual 1

@@ -6,22 +6,32 @@
 #   cvae_*             the CVAE stage (a CVAE trained for the same dataset and cvae_* settings is reused
 #                      from LOG_DIR/cvae_cache/); cvae_seed: the CVAE's seed, 0 (one CVAE for every run
 #                      seed) or null (the run's seed: one CVAE per seed, as the reference code)
-#   max_latent_action  bound of the latent box (2.0 in the reference code)
+#   max_latent_action  bound of the latent box (2.0 in the reference code), or auto (read off the data:
+#                      the bound holding 99 % of the encoder means, plas/latent_box.py)
 #   variant            reference (the paper's update: critic on the dataset's actions, lambda-mixed
 #                      twin target), stock (stock TD3, critic on decoded actions) or latent_critic
-# Defaults are the reference code's (../shared/specs/plas.md); the VAE is 128-128 on medium-replay data
-# as in d3rlpy's reproduction, 750-750 elsewhere.
+# Defaults are the reference code's (../shared/specs/plas.md) but for the latent box (1.0, not 2.0) and the
+# CVAE's seed (the run's), measured below; the VAE is 128-128 on medium-replay data as in d3rlpy's
+# reproduction, 750-750 elsewhere.
 # Minari's mujoco/*-v0 datasets are Gymnasium v5 data, not D4RL's: scores do not compare with the paper's.
 
 default: &default
   n_timesteps: !!float 5e5
-  variant: stock        # stock TD3 + decoding critic: within noise of `reference` (benchmarks/README.md)
+  variant: stock        # stock TD3 + decoding critic; `reference` (seed 0, bound 2): 16.3 / 27.4 on Walker2d M-E / M against 31.5 / 13.4
   cvae_n_timesteps: !!float 5e5
   cvae_batch_size: 100
   cvae_learning_rate: !!float 1e-4
   cvae_hidden_sizes: [750, 750]
   cvae_kl_weight: 0.5
-  max_latent_action: 2.0
+  # The latent box and the CVAE seed: bound 1.0 (the reference code's 2.0 halved), one CVAE per run seed.
+  # TD3 pins 58-97 % of its latent components at the box's edge; at bound 1 the corners lie at the
+  # prior's typical norm sqrt(latent_dim), at bound 2 twice beyond it. On the committed suite (3 seeds,
+  # 30k TD3 steps, benchmarks/README.md "PLAS on the suite"): Walker2d medium-expert 86.7 +- 6.1 against
+  # 31.5 at bound 2 (seed 0), medium 30.6 +- 2.2 (13.4), medium-replay 17.6 +- 5.1 (8.7), Hopper 14.6
+  # +- 12.8, HalfCheetah 19.9 +- 3.5 against 22.8 +- 1.1 at bound 2: it costs 2.9 there, every other
+  # dataset gains. No seed's mean Q came near r_max / (1 - gamma) (peak 281 against 781).
+  max_latent_action: 1.0
+  cvae_seed: null       # one CVAE per seed, as the reference code: one bad CVAE no longer fails every seed
   learning_rate: !!float 1e-3          # critic; the actor learns at actor_lr_scale (0.1) times it
   batch_size: 100
   tau: 0.005

@@ -8,14 +8,14 @@
 
 default: &default
   n_timesteps: !!float 5e5
-  variant: stock        # stock TD3 + decoding critic: within noise of `reference` (benchmarks/README.md)
+  variant: stock        # stock TD3 + decoding critic, as plas.yml
   phi: 0.05
   cvae_n_timesteps: !!float 5e5
   cvae_batch_size: 100
   cvae_learning_rate: !!float 1e-4
   cvae_hidden_sizes: [750, 750]
   cvae_kl_weight: 0.5
-  max_latent_action: 2.0
+  max_latent_action: 2.0  # the reference code's: PLAS's 1.0 (plas.yml) was measured without the residual, not with it
   learning_rate: !!float 1e-3
   batch_size: 100
   tau: 0.005

@@ -15,8 +15,11 @@ from torch import nn
 from sb3_latent.data.spaces import unscale_action
 from sb3_latent.models.cvae import ConditionalVAE
 
-#: bound of the latent box in the reference code (Wenxuan-Zhou/PLAS, ``max_latent_action``)
-MAX_LATENT_ACTION = 2.0
+#: default bound of the latent box: half the reference code's 2.0 (Wenxuan-Zhou/PLAS, ``max_latent_action``).
+#: TD3 acts at the box's corners; at 1.0 they lie at the prior's typical norm (benchmarks/README.md, PLAS)
+MAX_LATENT_ACTION = 1.0
+#: the reference code's bound
+REFERENCE_MAX_LATENT_ACTION = 2.0
 
 
 def latent_action_dim(latent_dim: int, action_dim: int, phi: float) -> int:

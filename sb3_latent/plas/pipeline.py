@@ -117,7 +117,7 @@ def make_plas(
     :param cvae_kwargs: ``n_steps``, ``batch_size``, ``learning_rate``, ``hidden_sizes``,
         ``latent_dim``, ``kl_weight``, ``seed`` (defaults: the reference code's, 500k steps).
         ``normalize_observations`` comes from this function's argument.
-    :param max_latent_action: Bound of the latent box (2.0 in the reference code), or ``"auto"``: the
+    :param max_latent_action: Bound of the latent box (default 1.0; 2.0 in the reference code), or ``"auto"``: the
         bound holding 99 % of the data's encoder means (:func:`~sb3_latent.plas.latent_box.data_latent_bound`;
         recorded in ``cvae_dir/latent_box.json`` and in ``setup.info``).
     :param normalize_observations: z-score observations with the dataset's statistics, in the CVAE

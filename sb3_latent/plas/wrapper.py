@@ -95,7 +95,7 @@ class LatentActionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     :param env: Env with a bounded Box action space.
     :param cvae: Path of a CVAE file (:meth:`ConditionalVAE.save`) or the model itself (frozen here).
-    :param max_latent_action: Bound of the latent box (2.0 in the reference code).
+    :param max_latent_action: Bound of the latent box (default 1.0; 2.0 in the reference code).
     :param phi: Bound of the PLAS+P residual in scaled action units; 0 (off) by default.
     :param device: Device the decoder runs on while acting.
     """

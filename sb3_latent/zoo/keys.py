@@ -60,5 +60,6 @@ PLAS_KEYS: dict[str, Any] = {
         for name, value in DEFAULT_CVAE_SETTINGS.items()
         if name != "normalize_observations"  # a data key (DATA_KEYS), shared with the TD3 stage
     },
-    "max_latent_action": MAX_LATENT_ACTION,
+    "max_latent_action": MAX_LATENT_ACTION,  # 1.0, not the reference code's 2.0 (zoo_configs/plas.yml says why)
+    "cvae_seed": None,  # the run's seed: one CVAE per seed, as the reference code
 }
