@@ -11,8 +11,9 @@ TORCH_CPU_INDEX ?= https://download.pytorch.org/whl/cpu
 DATASET ?= sb3-latent/hopper/mixed-v0
 ALGO ?= plas
 # The demo's gradient steps (PLAS: its TD3 stage, after the CVAE's 20k). 10k, not the bundled config's 30k:
-# in the benchmark grid both PLAS variants' 3 seeds stayed above the data's mean through 20k steps, and
-# 3 of the 6 runs fell below it by 30k (benchmarks/README.md, "suite grid").
+# in the suite grid (2026-12-24, PLAS's defaults) all 3 seeds scored above the data's 5.9 at 10k steps
+# (31.1, 30.6, 10.5) and at 25k, but seed 0 fell to -0.2 at the last evaluation of 30k
+# (benchmarks/README.md, "PLAS on the suite").
 DEMO_STEPS ?= 10000
 
 .PHONY: demo test install install-dev lint bench clean datasets test-min
