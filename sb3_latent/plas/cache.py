@@ -1,9 +1,11 @@
-"""The CVAE cache: a CVAE is trained once per (dataset, CVAE settings) and reused by every seed.
+"""The CVAE cache: a CVAE is trained once per (dataset, CVAE settings, its seed) and reused by every run
+that asks for the same (the zoo's PLAS trains one per run seed, ``cvae_seed: null``; ``cvae_seed: 0``
+shares one across seeds).
 
 ``<cache_dir>/<key>/cvae.safetensors`` with ``key`` a hash of the dataset's (observation,
 action) pairs and the settings; ``cvae.json`` beside it records how it was trained. A
-``filelock.FileLock`` (which works on every OS) makes parallel seeds wait for one training
-instead of each training its own; the file is written to a temporary name and renamed, so a
+``filelock.FileLock`` (which works on every OS) makes parallel runs wait for one training
+instead of each training the same; the file is written to a temporary name and renamed, so a
 reader never sees half a file.
 """
 
@@ -29,7 +31,7 @@ from sb3_latent.plas.cvae_training import train_cvae
 CACHE_ENV_VAR = "SB3_LATENT_CVAE_CACHE"
 
 #: train_cvae's settings with the reference code's values (Zhou et al. 2020), read from its signature;
-#: a seed and observation normalisation are on by default here (one CVAE per dataset, reused by every seed)
+#: a seed (0) and observation normalisation are on by default here
 DEFAULT_CVAE_SETTINGS: dict[str, Any] = {
     **{
         name: inspect.signature(train_cvae).parameters[name].default
