@@ -26,10 +26,11 @@ default: &default
   # The latent box and the CVAE seed: bound 1.0 (the reference code's 2.0 halved), one CVAE per run seed.
   # TD3 pins 58-97 % of its latent components at the box's edge; at bound 1 the corners lie at the
   # prior's typical norm sqrt(latent_dim), at bound 2 twice beyond it. On the committed suite (3 seeds,
-  # 30k TD3 steps, benchmarks/README.md "PLAS on the suite"): Walker2d medium-expert 86.7 +- 6.1 against
-  # 31.5 at bound 2 (seed 0), medium 30.6 +- 2.2 (13.4), medium-replay 17.6 +- 5.1 (8.7), Hopper 14.6
-  # +- 12.8, HalfCheetah 19.9 +- 3.5 against 22.8 +- 1.1 at bound 2: it costs 2.9 there, every other
-  # dataset gains. No seed's mean Q came near r_max / (1 - gamma) (peak 281 against 781).
+  # 30k TD3 steps, benchmarks/README.md "PLAS on the suite"), against bound 2 with one shared CVAE:
+  # Walker2d medium-expert 86.7 +- 6.1 (45.0 +- 9.6), medium 30.6 +- 2.2 (18.0 +- 13.1), medium-replay
+  # 17.6 +- 5.1 (11.2 +- 1.9), Hopper 14.6 +- 12.8 (8.9 +- 6.2), HalfCheetah 19.9 +- 3.5 (22.8 +- 1.1):
+  # it costs 2.9 there, every other dataset gains. No seed's mean Q came near r_max / (1 - gamma) (peak
+  # 281 against 781); at bound 2 two Walker2d medium seeds went past it (942 and 1,391).
   max_latent_action: 1.0
   cvae_seed: null       # one CVAE per seed, as the reference code: one bad CVAE no longer fails every seed
   learning_rate: !!float 1e-3          # critic; the actor learns at actor_lr_scale (0.1) times it
