@@ -4,11 +4,13 @@ TD3's actor ends in ``tanh`` and, on our Walker2d suite, pins 74-91 % of its lat
 the box's edge (the ``plas/latent_edge_share`` log). So the box's corners are where the policy acts,
 and a box wider than the encoder's reach asks the decoder for latents it never saw. How far the
 encoder reaches differs by dataset: a CVAE that hardly uses its latent (Walker2d medium-expert:
-KL 0.1 nats, 2 of 12 dimensions in use) puts 99 % of the data's means within 1.2, one that uses six
-dimensions (HalfCheetah, Walker2d medium-replay) within 1.9-2.0, the reference code's fixed bound.
+KL 0.1 nats, 2 of 12 dimensions in use) puts 99 % of the data's means within 1.2-1.3, one that uses
+six dimensions (HalfCheetah, Walker2d medium-replay) within 2.1-2.2.
 
 ``auto`` takes the bound that holds :data:`AUTO_QUANTILE` of the data's encoder means in every
-dimension at once: the quantile of ``max_j |mu_j(s, a)|`` over the dataset's transitions.
+dimension at once: the quantile of ``max_j |mu_j(s, a)|`` over the dataset's transitions. On the
+committed suite it lost to the fixed default of 1.0 (Walker2d medium-expert 35.3 against 86.7 over
+3 seeds; benchmarks/README.md, "PLAS on the suite"): an option, not the default.
 """
 
 from __future__ import annotations
