@@ -168,7 +168,7 @@ def test_decoding_critic_judges_decoded_actions(cvae_path):
     policy = TD3(LatentTD3Policy, env, policy_kwargs=env.policy_kwargs(**SMALL)).policy
     obs, scaled = th.rand(5, 2) * 2 - 1, th.rand(5, 4) * 2 - 1
     with th.no_grad():
-        decoded = env.cvae.decode(obs, scaled * 2.0)  # unscaled from [-1, 1] to the latent box
+        decoded = env.cvae.decode(obs, scaled * env.max_latent_action)  # unscaled from [-1, 1] to the latent box
         q1, q2 = policy.critic(obs, scaled)
         assert th.allclose(q1, policy.critic.q_networks[0](th.cat([obs, decoded], 1)), atol=1e-6)
         assert th.allclose(q2, policy.critic.q_networks[1](th.cat([obs, decoded], 1)), atol=1e-6)
@@ -195,6 +195,7 @@ def test_actor_learning_rate_scale():
 def test_plas_defaults(cvae_path):
     env = LatentActionWrapper(Bandit(), cvae_path)
     model = PLAS("LatentTD3Policy", env, policy_kwargs=env.policy_kwargs())
+    assert env.action_space.high.tolist() == [1.0] * 4  # the latent box: 1.0, half the reference code's 2.0
     assert (model.policy_delay, model.target_policy_noise, model.batch_size, model.tau, model.lmbda) == (
         1,
         0.0,
