@@ -28,6 +28,7 @@ from sb3_latent.analysis.cvae_report import (
 from sb3_latent.data import from_arrays
 from sb3_latent.plas import make_plas
 from sb3_latent.plas.cvae_training import train_cvae
+from sb3_latent.plas.decoding import MAX_LATENT_ACTION
 from sb3_latent.plas.diagnostics import latent_diagnostics
 from sb3_latent.plas.pipeline import warn_on_cvae
 
@@ -125,7 +126,11 @@ def test_report_files_table_and_cli(reports, two_mode, tmp_path, capsys, monkeyp
     assert args.func(args) == 0
     printed = capsys.readouterr().out
     assert "Warning: PLAS: the CVAE decodes its latent box outside the data" in printed
-    assert json.loads((tmp_path / "cli" / "cvae_report.json").read_text())["active_dims_kl"] == 1
+    saved = json.loads((tmp_path / "cli" / "cvae_report.json").read_text())
+    assert saved["active_dims_kl"] == 1
+    # a CVAE file has no run to read its box from: PLAS's default box, not the reference code's 2.0
+    assert saved["max_latent_action"] == MAX_LATENT_ACTION == 1.0
+    assert f"(latent bound {MAX_LATENT_ACTION:g})" in printed
 
 
 def test_make_plas_warns_once_on_a_cvae_that_fails(reports, two_mode, one_mode, capsys):

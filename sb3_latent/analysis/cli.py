@@ -23,6 +23,7 @@ from sb3_latent.analysis.q_estimation import (
 from sb3_latent.analysis.tn import TN_ALGOS, dqs_tn
 from sb3_latent.benchmark.cli import add_grid_flags, grid_call, print_outcome
 from sb3_latent.cli_utils import ERROR_EXIT_CODE, HelpFormatter, print_error
+from sb3_latent.plas.decoding import MAX_LATENT_ACTION
 from sb3_latent.zoo.config import ConfigError
 
 
@@ -61,7 +62,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     q.add_argument("--tail-weight", type=float, default=0.01, help="largest gamma^(T-t) kept with --truncation drop")
     q.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
     q.add_argument("--no-plot", action="store_true", help="no scatter PNG")
-    q.add_argument("--out", default=None, metavar="DIR", help="also write the runs' table and per-folder summary: DIR/q_error.md, q_error.csv, q_error_summary.csv")
+    q.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="also write the runs' table and per-folder summary: DIR/q_error.md, q_error.csv, q_error_summary.csv",
+    )
     q.set_defaults(func=_run_q_error)
 
     phi = analyses.add_parser(
@@ -119,7 +125,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     cv.add_argument("--cvae", default=None, metavar="PATH", help="a CVAE file instead of a run folder's")
     cv.add_argument("--dataset", default=None, metavar="ID", help="the dataset of --cvae (default: its cvae.json's)")
     cv.add_argument("--max-latent-action", type=float, default=None, metavar="B",
-                    help="the latent box's bound (default: the run's, else 2.0)")  # fmt: skip
+                    help=f"the latent box's bound (default: the run's, else PLAS's default {MAX_LATENT_ACTION:g})")  # fmt: skip
     cv.add_argument("--n-samples", type=int, default=20_000, help="data points measured (a random subset)")
     cv.add_argument("--n-states", type=int, default=1_000, help="held-out states at which the box is decoded")
     cv.add_argument("--n-draws", type=int, default=32, help="uniform draws, and corners, per state")
@@ -194,7 +200,7 @@ def _run_cvae(args: argparse.Namespace) -> int:
                 dataset = json.loads((path.parent / "cvae.json").read_text()).get("dataset")
             if dataset is None:
                 raise ConfigError(f"which dataset was {path} trained on? Give --dataset ID.")
-            bound = 2.0 if args.max_latent_action is None else args.max_latent_action
+            bound = MAX_LATENT_ACTION if args.max_latent_action is None else args.max_latent_action
             report = data_report(ConditionalVAE.load(path), sd.load(dataset), bound, **kwargs)
             meta = {"dataset": dataset, "cvae": str(path), "max_latent_action": bound}
             out = args.out or path.parent

@@ -35,6 +35,7 @@ import numpy as np
 import torch as th
 
 from sb3_latent.models.cvae import ConditionalVAE
+from sb3_latent.plas.decoding import MAX_LATENT_ACTION
 
 CVAE_REPORT_JSON = "cvae_report.json"
 CVAE_REPORT_PNG = "cvae_report.png"
@@ -91,8 +92,11 @@ class CVAEReport:
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out.pop("samples")
-        out.update(mean_recon_ratio=self.mean_recon_ratio, off_support_share=self.off_support_share,
-                   excess_off_support_share=self.excess_off_support_share)
+        out.update(
+            mean_recon_ratio=self.mean_recon_ratio,
+            off_support_share=self.off_support_share,
+            excess_off_support_share=self.excess_off_support_share,
+        )
         return out
 
 
@@ -175,7 +179,7 @@ def cvae_report(
     cvae: ConditionalVAE,
     observations: np.ndarray,
     actions: np.ndarray,
-    max_latent_action: float = 2.0,
+    max_latent_action: float = MAX_LATENT_ACTION,
     n_samples: int = 20_000,
     n_states: int = 1_000,
     n_draws: int = 32,
@@ -341,7 +345,9 @@ def write_cvae_report(report: CVAEReport, out_dir: str | Path, title: str = "", 
     return {"json": str(out / CVAE_REPORT_JSON), "png": str(png)}
 
 
-def data_report(cvae: ConditionalVAE, data: Any, max_latent_action: float = 2.0, **kwargs: Any) -> CVAEReport:
+def data_report(
+    cvae: ConditionalVAE, data: Any, max_latent_action: float = MAX_LATENT_ACTION, **kwargs: Any
+) -> CVAEReport:
     """:func:`cvae_report` on an ``OfflineData`` (its observations and scaled actions)."""
     return cvae_report(cvae, data.observations, data.scaled_actions(), max_latent_action, **kwargs)
 
