@@ -376,7 +376,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-candidates", type=int, default=None, help="the first N policies of each pool (quick looks)")
     p.add_argument("--unfinished", action="store_true", help="also runs without summary.json")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument("--report-only", action="store_true",
+                   help="rebuild the tables from OUT/ope_validation.json alone (no models, rollouts or fits)")  # fmt: skip
     return p
+
+
+def rebuild_pools(content: dict[str, Any], n_boot: int, seed: int) -> list[dict[str, Any]]:
+    """The pools of a written ``ope_validation.json`` with their arrays and metrics recomputed from its candidate rows."""
+    rows = content["candidates"]
+    pools = []
+    for p in content["pools"]:
+        if "skipped" in p:
+            pools.append(p)
+            continue
+        mine = [r for r in rows if r["dataset"] == p["dataset"]]
+        arrays = {k: np.array([float(r[k]) for r in mine]) for k in ope_tables.CANDIDATE_KEYS}
+        labels = [r["label"] for r in mine]
+        picks = {k: [labels.index(label) for label in v] for k, v in p["picks"].items()}
+        pools.append({**p, "arrays": arrays, "metrics": ope_tables.pool_metrics(arrays, picks, n_boot, seed)})
+    return pools
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
@@ -388,6 +406,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     torch.set_num_threads(args.threads)
     began = time.perf_counter()
     args.out.mkdir(parents=True, exist_ok=True)
+    if args.report_only:
+        written = args.out / "ope_validation.json"
+        if not written.is_file():
+            raise SystemExit(f"bench_ope.py: no {written} to rebuild the tables from; run the validation first.")
+        content = json.loads(written.read_text())
+        report = {k: content[k] for k in ("command", "settings", "wall_s")}
+        report["rebuilt_by"] = "python benchmarks/bench_ope.py " + shlex.join(argv)
+        return ope_tables.write_report(rebuild_pools(content, args.bootstrap, args.seed), report, args.out, args.min_spread)
     pools = [run_pool(d, args) for d in args.datasets]
     wall = time.perf_counter() - began
     settings = {k: [str(x) for x in v] if k == "logs" else (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}

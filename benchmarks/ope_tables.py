@@ -25,6 +25,7 @@ from sb3_latent.ope.validation import (
 )
 
 FQE = "FQE"
+DISCOUNTED_TRUTH = "discounted truth (an exact FQE)"
 #: name -> (array of higher-is-better values, its sign, the value estimate compared with the discounted truth)
 SELECTORS: dict[str, tuple[str, float, str | None]] = {
     FQE: ("fqe", 1.0, "fqe"),
@@ -33,6 +34,8 @@ SELECTORS: dict[str, tuple[str, float, str | None]] = {
     "critic's Q(s0)": ("critic_q0", 1.0, "critic_q0"),
     "- action distance": ("action_distance", -1.0, None),
     "noise floor (second rollouts)": ("score_2", 1.0, "disc_2"),
+    # FQE's own target known exactly: how well any gamma-discounted estimate can rank by the score
+    DISCOUNTED_TRUTH: ("disc", 1.0, None),
 }
 #: baselines that pick given candidates: the key of bench_ope's picks
 PICKS = {"final model, default run": "default", "final model, a random run": "finals"}
@@ -173,7 +176,8 @@ def _header(report: dict[str, Any], judged: list[dict[str, Any]]) -> list[str]:
     computed = {k: sum(p["computed_s"][k] for p in judged) for k in ("rollouts_s", "signals_s", "fqe_s", "fqe_0_s")}
     per = [p["computed_s"]["rollouts_per_candidate_s"] for p in judged]
     return [
-        "# OPE validation: does FQE pick better models than the baselines?", "", "```bash", report["command"], "```", "",
+        "# OPE validation: does FQE pick better models than the baselines?", "", "```bash", report["command"],
+        *([report["rebuilt_by"] + "   # the tables again, from ope_validation.json"] if "rebuilt_by" in report else []), "```", "",
         f"Wall time of this invocation {report['wall_s']:.0f} s ({report['wall_s'] / 60:.1f} min; it reuses what "
         f"`{s['out']}/candidates/` caches). The cached work took, when computed: rollouts {computed['rollouts_s']:.0f} s "
         f"({np.mean(per) if per else float('nan'):.1f} s per candidate for {2 * s['rollouts']} episodes), action distance "
@@ -202,11 +206,14 @@ def _pooled_section(counted: list[dict[str, Any]]) -> list[str]:
     return lines + [""]
 
 
+#: per-candidate arrays a pool's rows carry (and :func:`pool_metrics` reads)
+CANDIDATE_KEYS = ("score", "score_se", "disc", "disc_se", "score_2", "disc_2", "fqe", "fqe_low", "fqe_high",
+                  "fqe_converged", "fqe_0", "critic_q0", "action_distance")  # fmt: skip
+
+
 def candidate_rows(p: dict[str, Any]) -> list[dict[str, Any]]:
-    keys = ("score", "score_se", "disc", "disc_se", "score_2", "disc_2", "fqe", "fqe_low", "fqe_high", "fqe_converged",
-            "fqe_0", "critic_q0", "action_distance")  # fmt: skip
     return [{"dataset": p["dataset"], **{k: c[k] for k in ("label", "group", "algo", "seed", "kind", "step", "model")},
-             **{k: float(p["arrays"][k][i]) for k in keys}} for i, c in enumerate(p["candidates"])]  # fmt: skip
+             **{k: float(p["arrays"][k][i]) for k in CANDIDATE_KEYS}} for i, c in enumerate(p["candidates"])]  # fmt: skip
 
 
 def write_report(pools: list[dict[str, Any]], report: dict[str, Any], out: Path, min_spread: float) -> dict[str, Any]:

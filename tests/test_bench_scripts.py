@@ -105,6 +105,18 @@ def test_bench_ope_end_to_end_at_a_tiny_scale(ope_logs, pendulum_id, tmp_path):
     again = bench.main(argv)
     assert {p: p.stat().st_mtime_ns for p in (out / "candidates").glob("*.json")} == stamps
     assert again["metrics"] == content["metrics"]
+    # --report-only: the same tables from ope_validation.json alone, with the models gone
+    for c in candidates:
+        Path(c["model"]).rename(Path(c["model"]).with_suffix(".gone"))
+    try:
+        rebuilt = bench.main([*argv, "--report-only"])
+    finally:
+        for c in candidates:
+            Path(c["model"]).with_suffix(".gone").rename(c["model"])
+    assert rebuilt["metrics"] == content["metrics"] and "--report-only" in (out / "ope_validation.md").read_text()
+    # the exact discounted value as a selector: Spearman 1 with the discounted truth it is
+    exact = content["metrics"][pendulum_id]["discounted truth (an exact FQE)"]
+    assert exact["spearman_disc"] == pytest.approx(1.0) and exact["n"] == 6
 
 
 # --------------------------------------------------------------------------- bench_ope_d3rlpy.py
