@@ -29,7 +29,8 @@ Selectors, each judged on the whole pool:
   dataset's actions (scaled to [-1, 1]) over all transitions.
 - baselines: the final model of the default run (``--default-run``, seed 0), the final model of a
   run taken at random (the mean over the pool's runs), a uniform random pick (exact expectations),
-  and the noise floor.
+  and the noise floor; and the discounted truth itself (what an exact FQE would return: how well
+  any ``--gamma`` estimate can rank by the score).
 
 Metrics per pool, each with a 95% bootstrap interval over the candidates (``--bootstrap``
 resamples, the same for every selector): Spearman with the true score (and with the discounted
@@ -44,6 +45,7 @@ by its content hash (its path and mtime inside): truth, cheap signals and FQE re
 recomputed only when missing or computed with other settings; ``OUT/pools/<dataset slug>.json``:
 the pool's members and what its FQE fits cost. Output: ``OUT/ope_validation.md`` (tables, command,
 wall time), ``.csv`` (one row per pool and selector), ``_candidates.csv`` and ``.json``.
+``--report-only`` rebuilds them from ``OUT/ope_validation.json`` alone (no models needed).
 """
 
 from __future__ import annotations
