@@ -13,6 +13,8 @@
    --device DEVICE`` end to end on the bundled ``sb3-latent/hopper/mixed-v0`` for ``--train-steps``
    gradient steps of every algorithm (one evaluation episode at the end).
 2. The fused against the loop critic: forward + backward steps/s at batch 256, 3 x 256, obs 17, act 6.
+   Then FQE of 20 candidates as one batched fit against 20 separate fits
+   (``sb3_latent.ope.measure_batched_speedup``, the estimator's default sizes; issue 27 asks for 5x).
 3. Gradient steps/s, HalfCheetah-shaped synthetic data (obs 17, act 6), each algorithm at its
    ``zoo_configs`` default sizes: ``ours`` is the algorithm through ``train_offline``; ``plain`` the
    bare PyTorch step of ``bench_plas_speed.py`` / ``bench_dqs_speed.py``. Modes: ``eager``;
@@ -118,6 +120,8 @@ class Report:
     checks: list[Check] = field(default_factory=list)
     critic: list[CriticRow] = field(default_factory=list)
     rows: list[Row] = field(default_factory=list)
+    #: ``sb3_latent.ope.measure_batched_speedup``: one batched FQE fit of K candidates against K fits
+    fqe: dict[str, float] | None = None
 
     def markdown(self) -> str:
         lines = [*self.header, ""]
@@ -138,6 +142,14 @@ class Report:
                     f"| {name} | {c.loop_per_s:.1f} | {c.fused_per_s:.1f} | {c.fused_per_s / c.loop_per_s:.2f} |"
                 )
             lines.append("")
+        if self.fqe:
+            f = self.fqe
+            lines += [
+                f"FQE of {f['n_policies']:.0f} candidates, {f['n_steps']:.0f} steps at the estimator's default sizes: "
+                f"one batched fit {f['batched_s']:.2f} s, separate fits {f['separate_s']:.2f} s, "
+                f"**{f['speedup']:.2f}x** (issue 27 asks for 5x).",
+                "",
+            ]
         if self.rows:
             lines += [
                 "| algorithm | step | mode | grad steps/s | vs eager | compile s | min per 1M steps | paper, RTX 4090 | note |",
@@ -681,6 +693,13 @@ def main(argv: list[str] | None = None) -> int:
     for layer_norm in (True, False):
         report.critic.append(time_critic(device, layer_norm, max(args.steps // 2, 10), rounds=max(3, args.rounds)))
     sections["critic"] = time.monotonic() - t0
+    t0 = time.monotonic()
+    from sb3_latent.ope import measure_batched_speedup
+
+    report.fqe = measure_batched_speedup(
+        n_policies=20, n_steps=20 if args.quick else 500, n_transitions=2_000 if args.quick else 20_000, device=device
+    )
+    sections["fqe"] = time.monotonic() - t0
     t0 = time.monotonic()
 
     specs = []

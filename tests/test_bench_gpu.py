@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -77,6 +78,13 @@ def test_the_cpu_smoke_run_times_every_row(smoke):
         # within that rounding (0.05 steps/s), which is more than 1 % on a loaded machine's slow rows
         assert float(minutes) == pytest.approx(1e6 / float(rate) / 60, rel=max(0.01, 0.051 / float(rate)), abs=0.5)
         assert paper == (str(PAPER[algo]) if impl == "ours" and algo in PAPER else "—")
+
+
+def test_the_cpu_smoke_run_times_batched_fqe_against_separate_fits(smoke):
+    _, out = smoke
+    (line,) = [line for line in out.read_text().splitlines() if line.startswith("FQE of 20 candidates")]
+    batched, separate, speedup = re.search(r"batched fit ([\d.]+) s, separate fits ([\d.]+) s, \*\*([\d.]+)x", line).groups()
+    assert float(batched) > 0 and float(speedup) == pytest.approx(float(separate) / float(batched), rel=0.05, abs=0.01)
 
 
 def test_a_failed_check_or_row_is_reported_not_hidden(monkeypatch):
