@@ -83,7 +83,9 @@ def test_the_cpu_smoke_run_times_every_row(smoke):
 def test_the_cpu_smoke_run_times_batched_fqe_against_separate_fits(smoke):
     _, out = smoke
     (line,) = [line for line in out.read_text().splitlines() if line.startswith("FQE of 20 candidates")]
-    batched, separate, speedup = re.search(r"batched fit ([\d.]+) s, separate fits ([\d.]+) s, \*\*([\d.]+)x", line).groups()
+    batched, separate, speedup = re.search(
+        r"batched fit ([\d.]+) s, separate fits ([\d.]+) s, \*\*([\d.]+)x", line
+    ).groups()
     assert float(batched) > 0 and float(speedup) == pytest.approx(float(separate) / float(batched), rel=0.05, abs=0.01)
 
 
