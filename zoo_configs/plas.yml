@@ -17,7 +17,11 @@
 
 default: &default
   n_timesteps: !!float 5e5
-  variant: stock        # stock TD3 + decoding critic; `reference` (seed 0, bound 2): 16.3 / 27.4 on Walker2d M-E / M against 31.5 / 13.4
+  # stock TD3 + decoding critic. The paper's own update (`reference`) on the suite at these defaults,
+  # 3 seeds: Hopper 27.1 +- 6.7 (stock 14.6 +- 12.8), HalfCheetah 21.1 +- 0.8 (19.9 +- 3.5), but Walker2d
+  # medium-expert 76.3 +- 19.1 (86.7 +- 6.1), medium 25.8 +- 9.9 (30.6 +- 2.2), medium-replay 14.3 +- 1.3
+  # (17.6 +- 5.1): it loses on the three Walker2d splits, so stock stays.
+  variant: stock
   cvae_n_timesteps: !!float 5e5
   cvae_batch_size: 100
   cvae_learning_rate: !!float 1e-4
