@@ -180,3 +180,24 @@ def test_the_reporter_reports_each_evaluation_and_prunes_before_the_last():
     trial = _Trial(prune=False)
     TrialReporter(trial, "rollouts", n_timesteps=100).write({"eval/mean_reward": -900.0}, {}, 50)
     assert trial.reports == [(50, -900.0)]
+
+
+def test_workers_write_the_report_in_turn_so_the_last_one_sees_every_finished_trial(tmp_path):
+    import threading
+
+    from filelock import FileLock
+
+    from sb3_latent.zoo.optimize import write_report
+
+    study = optuna.create_study(direction="maximize")
+    study.add_trial(optuna.trial.create_trial(params={}, distributions={}, value=1.0))
+    running = study.ask()  # another worker's trial, not finished yet
+    done = threading.Event()
+    with FileLock(str(tmp_path / ".report.lock")):  # that worker is writing its report
+        writer = threading.Thread(target=lambda: (write_report(study, tmp_path, "sqlite:///x.db"), done.set()))
+        writer.start()
+        assert not done.wait(1.0)  # this worker waits its turn: it has not read the storage yet
+        study.tell(running, 2.0)  # the other worker's trial finishes before it lets go
+    writer.join(timeout=60)
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["states"] == {"COMPLETE": 2} and report["best_trial"]["number"] == 1

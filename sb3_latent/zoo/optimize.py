@@ -451,7 +451,18 @@ def _trial_row(trial: Any) -> dict[str, Any]:
 
 
 def write_report(study: Any, study_dir: Path, storage_url: str) -> dict[str, Any]:
-    """``report.json``, ``report.md``, ``best_ALGO.yml`` and ``plots/*.png`` of the study, from its storage."""
+    """``report.json``, ``report.md``, ``best_ALGO.yml`` and ``plots/*.png`` of the study, from its storage.
+
+    Workers finishing together take turns (a file lock around reading the storage and writing), so the
+    report written last is read last: it sees every worker's finished trials, never an older snapshot.
+    """
+    from filelock import FileLock
+
+    with FileLock(str(study_dir / ".report.lock")):
+        return _write_report(study, study_dir, storage_url)
+
+
+def _write_report(study: Any, study_dir: Path, storage_url: str) -> dict[str, Any]:
     trials = study.get_trials(deepcopy=False)
     states: dict[str, int] = {}
     for t in trials:
