@@ -1,0 +1,11 @@
+algo: d3rlpy:plas
+dataset: bench/walker2d/medium-expert-v0
+device: cpu
+env_id: Walker2d-v5
+eval_episodes: 10
+eval_freq: 5000
+hyperparams: {}
+log_folder: /work/build/logs/suite
+n_timesteps: 30000
+package_version: 0.1.0
+seed: 2
